@@ -1,0 +1,5 @@
+import sys
+
+from textmesh4d.cli import main
+
+sys.exit(main())

@@ -1,0 +1,42 @@
+"""The project's exception types.
+
+Every error a user can cause (a bad file, a bad option, a missing model) is raised as one
+of these, with a one-line message; the CLI prints that line and exits non-zero, without a
+traceback from inside a library.
+"""
+
+from __future__ import annotations
+
+
+class TextMesh4DError(Exception):
+    """Base class of every error textmesh4d reports to a user."""
+
+    exit_code: int = 2
+
+
+class MeshError(TextMesh4DError):
+    """A mesh file is missing, unreadable or unusable."""
+
+
+class ConfigError(TextMesh4DError):
+    """A configuration key or value is unknown or out of range."""
+
+
+class ModelNotAvailableError(TextMesh4DError):
+    """Pretrained weights are not in the local cache and cannot be fetched."""
+
+
+class ExportError(TextMesh4DError):
+    """A 4D mesh cannot be written or read back in the requested format."""
+
+
+class OutputExistsError(TextMesh4DError):
+    """An output path exists and ``force`` was not given."""
+
+
+class ReferenceDataError(TextMesh4DError):
+    """A folder of reference frames or its cameras file is malformed."""
+
+
+class RenderError(TextMesh4DError):
+    """Inputs to the renderer are inconsistent (shapes, devices, dtypes)."""

@@ -1,0 +1,1 @@
+"""textmesh4d.guidance."""

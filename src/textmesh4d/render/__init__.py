@@ -1,0 +1,27 @@
+"""Rendering: cameras and a differentiable rasterizer (pure PyTorch; nvdiffrast when
+importable). Imports no guidance.
+
+Public API::
+
+    from textmesh4d.render import Cameras, render
+    cams = Cameras.orbit(elevation_deg=e, azimuth_deg=a, distance=2.0, fov_deg=40.0, resolution=(H, W))
+    out = render(vertices, faces, cams, vertex_colors=colors)   # out.rgb (B,H,W,3), out.alpha (B,H,W,1)
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "Cameras": "camera",
+    "render": "renderer",
+    "RenderOutput": "renderer",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
