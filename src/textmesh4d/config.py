@@ -184,7 +184,9 @@ def from_dict(cls: type[T], data: dict, _prefix: str = "") -> T:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"unknown config key {_prefix}{unknown[0]} (known: {', '.join(sorted(names))})")
+        raise ConfigError(
+            f"unknown config key {_prefix}{unknown[0]} (known: {', '.join(sorted(names))})"
+        )
     kwargs = {k: _coerce(v, hints[k], f"{_prefix}{k}") for k, v in data.items()}
     cfg = cls(**kwargs)
     validate(cfg, _prefix)
@@ -235,7 +237,9 @@ def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
             hint = get_type_hints(klass)[part]
             if i == len(parts) - 1:
                 if dataclasses.is_dataclass(hint) and not isinstance(raw, dict):
-                    raise ConfigError(f"{key} is a section; set one of its fields, e.g. {key}.<field>=...")
+                    raise ConfigError(
+                        f"{key} is a section; set one of its fields, e.g. {key}.<field>=..."
+                    )
                 node[part] = _coerce(raw, hint, key)
                 node[part] = to_dict(node[part])
             else:

@@ -59,7 +59,9 @@ def uv_sphere(n_lat: int = 32, n_lon: int = 64, radius: float = 1.0) -> tuple[Te
     lat = np.linspace(0, math.pi, n_lat + 1)[1:-1]
     lon = np.linspace(0, 2 * math.pi, n_lon, endpoint=False)
     la, lo = np.meshgrid(lat, lon, indexing="ij")
-    ring = np.stack([np.sin(la) * np.sin(lo), np.cos(la), np.sin(la) * np.cos(lo)], -1).reshape(-1, 3)
+    ring = np.stack([np.sin(la) * np.sin(lo), np.cos(la), np.sin(la) * np.cos(lo)], -1).reshape(
+        -1, 3
+    )
     v = np.concatenate([[[0, 1, 0]], ring, [[0, -1, 0]]]) * radius
     idx = np.arange(ring.shape[0]).reshape(n_lat - 1, n_lon) + 1
     nxt = np.roll(idx, -1, axis=1)
@@ -86,19 +88,27 @@ def grid_uv(
     uv = np.stack([(X + width / 2) / width, (Y + height / 2) / height], -1).reshape(-1, 2)
     idx = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     vt, ft = _out(v, f)
     return vt, ft, torch.from_numpy(uv.astype(np.float32)), ft.clone()
 
 
-def grid(nx: int = 16, ny: int = 16, width: float = 2.0, height: float = 2.0) -> tuple[Tensor, Tensor]:
+def grid(
+    nx: int = 16, ny: int = 16, width: float = 2.0, height: float = 2.0
+) -> tuple[Tensor, Tensor]:
     """:func:`grid_uv` without the UVs: an open plane with one boundary loop."""
     v, f, _, _ = grid_uv(nx, ny, width, height)
     return v, f
 
 
 def tube(
-    n_around: int = 24, n_along: int = 16, radius: float = 0.25, length: float = 2.0, capped: bool = True
+    n_around: int = 24,
+    n_along: int = 16,
+    radius: float = 0.25,
+    length: float = 2.0,
+    capped: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """A cylinder along +Y centered at the origin; closed with fan caps when ``capped``."""
     theta = np.linspace(0, 2 * math.pi, n_around, endpoint=False)
@@ -117,7 +127,9 @@ def tube(
     return _out(v, np.concatenate(faces))
 
 
-def box(size: tuple[float, float, float] = (1.0, 1.0, 1.0), segments: int = 1) -> tuple[Tensor, Tensor]:
+def box(
+    size: tuple[float, float, float] = (1.0, 1.0, 1.0), segments: int = 1
+) -> tuple[Tensor, Tensor]:
     """An axis-aligned closed box centered at the origin, each side split ``segments``²."""
     n = segments
     s = np.linspace(-0.5, 0.5, n + 1)
@@ -159,5 +171,7 @@ def torus(
     idx = np.arange(n_major * n_minor).reshape(n_major, n_minor)
     nu, nw = np.roll(idx, -1, axis=0), np.roll(idx, -1, axis=1)
     nuw = np.roll(nu, -1, axis=1)
-    f = np.concatenate([np.stack([idx, nu, nuw], -1).reshape(-1, 3), np.stack([idx, nuw, nw], -1).reshape(-1, 3)])
+    f = np.concatenate(
+        [np.stack([idx, nu, nuw], -1).reshape(-1, 3), np.stack([idx, nuw, nw], -1).reshape(-1, 3)]
+    )
     return _out(v, f)

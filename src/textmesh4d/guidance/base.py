@@ -74,7 +74,9 @@ class Guidance(abc.ABC):
     #: True when the guidance's model weights are random (tiny test priors): runs say so.
     uses_random_weights: bool = False
 
-    def propose_cameras(self, step: int, batch: int, generator: torch.Generator | None = None) -> CameraProposal | None:
+    def propose_cameras(
+        self, step: int, batch: int, generator: torch.Generator | None = None
+    ) -> CameraProposal | None:
         """Cameras to render from at ``step``, or None to let the stage sample its own."""
         return None
 

@@ -136,7 +136,9 @@ class Cameras:
         far: float = 100.0,
     ) -> Cameras:
         """Cameras on a sphere around ``target``, looking at it (see the module docstring)."""
-        ref = next((x for x in (elevation_deg, azimuth_deg, distance) if isinstance(x, Tensor)), None)
+        ref = next(
+            (x for x in (elevation_deg, azimuth_deg, distance) if isinstance(x, Tensor)), None
+        )
         device = ref.device if ref is not None else torch.device("cpu")
         dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float32
         e = torch.as_tensor(elevation_deg, dtype=dtype, device=device).reshape(-1)
@@ -145,9 +147,13 @@ class Cameras:
         b = max(e.numel(), a.numel(), d.numel())
         e, a, d = (x.expand(b) if x.numel() == 1 else x for x in (e, a, d))
         if not (e.numel() == a.numel() == d.numel() == b):
-            raise RenderError("elevation, azimuth and distance must have one value or B values each")
+            raise RenderError(
+                "elevation, azimuth and distance must have one value or B values each"
+            )
         er, ar = torch.deg2rad(e), torch.deg2rad(a)
-        direction = torch.stack([torch.cos(er) * torch.sin(ar), torch.sin(er), torch.cos(er) * torch.cos(ar)], -1)
+        direction = torch.stack(
+            [torch.cos(er) * torch.sin(ar), torch.sin(er), torch.cos(er) * torch.cos(ar)], -1
+        )
         tgt = torch.as_tensor(target, dtype=dtype, device=device).expand(b, 3)
         c2w = look_at_c2w(tgt + d[:, None] * direction, tgt)
         return cls._with_fov(c2w, fov_deg, resolution, near, far)
@@ -171,7 +177,9 @@ class Cameras:
         """B orbit cameras drawn uniformly from the given ranges (degrees, scene units)."""
 
         def draw(lo: float, hi: float) -> Tensor:
-            u = torch.rand(batch, generator=generator, device=generator.device if generator else "cpu")
+            u = torch.rand(
+                batch, generator=generator, device=generator.device if generator else "cpu"
+            )
             return (lo + (hi - lo) * u).to(device or "cpu")
 
         return cls.orbit(
@@ -221,7 +229,11 @@ class Cameras:
         fov = _as_batch(fov_deg, b, c2w.device, c2w.dtype)
         fy = (h / 2.0) / torch.tan(torch.deg2rad(fov) / 2.0)
         focal = torch.stack([fy, fy], -1)
-        principal = torch.tensor([w / 2.0, h / 2.0], dtype=c2w.dtype, device=c2w.device).expand(b, 2).clone()
+        principal = (
+            torch.tensor([w / 2.0, h / 2.0], dtype=c2w.dtype, device=c2w.device)
+            .expand(b, 2)
+            .clone()
+        )
         return cls(c2w, focal, principal, (h, w), near, far)
 
     @classmethod
@@ -246,7 +258,14 @@ class Cameras:
     def __getitem__(self, index) -> Cameras:
         if isinstance(index, int):
             index = slice(index, index + 1) if index != -1 else slice(-1, None)
-        return Cameras(self.c2w[index], self.focal[index], self.principal[index], self.resolution, self.near, self.far)
+        return Cameras(
+            self.c2w[index],
+            self.focal[index],
+            self.principal[index],
+            self.resolution,
+            self.near,
+            self.far,
+        )
 
     @property
     def device(self) -> torch.device:
@@ -267,18 +286,31 @@ class Cameras:
     def to(self, device=None, dtype=None) -> Cameras:
         """A copy on ``device`` and/or with floating ``dtype``."""
         conv = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
-        return Cameras(conv(self.c2w), conv(self.focal), conv(self.principal), self.resolution, self.near, self.far)
+        return Cameras(
+            conv(self.c2w),
+            conv(self.focal),
+            conv(self.principal),
+            self.resolution,
+            self.near,
+            self.far,
+        )
 
     def repeat_interleave(self, repeats: int) -> Cameras:
         """Each camera repeated ``repeats`` times in a row (B·repeats cameras)."""
         r = lambda t: t.repeat_interleave(repeats, dim=0)  # noqa: E731
-        return Cameras(r(self.c2w), r(self.focal), r(self.principal), self.resolution, self.near, self.far)
+        return Cameras(
+            r(self.c2w), r(self.focal), r(self.principal), self.resolution, self.near, self.far
+        )
 
     def with_resolution(self, resolution: tuple[int, int]) -> Cameras:
         """The same cameras rendering at another resolution (intrinsics scaled)."""
         h, w = resolution
-        scale = torch.tensor([w / self.width, h / self.height], dtype=self.dtype, device=self.device)
-        return Cameras(self.c2w, self.focal * scale, self.principal * scale, (h, w), self.near, self.far)
+        scale = torch.tensor(
+            [w / self.width, h / self.height], dtype=self.dtype, device=self.device
+        )
+        return Cameras(
+            self.c2w, self.focal * scale, self.principal * scale, (h, w), self.near, self.far
+        )
 
     @property
     def eye(self) -> Tensor:
