@@ -1,0 +1,107 @@
+"""Build a prior from its config: the one entry point stages and commands use.
+
+    guidance = build_guidance(VideoSDSConfig(), "a dog wagging its tail", device="cuda")
+    out = guidance(GuidanceInput(frames, cameras, step, max_steps))
+    out.loss.backward()
+
+:func:`required_models` lists what a config needs and :func:`check_models` raises the
+:class:`~textmesh4d.errors.ModelNotAvailableError` for the first missing one, so a run
+can fail before its first optimization step; :func:`build_guidance` checks the same.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from textmesh4d.errors import ConfigError
+from textmesh4d.guidance.base import Guidance
+from textmesh4d.guidance.models import ensure_available, load_diffusion_components
+from textmesh4d.guidance.mvdream import MVDreamConfig, MVDreamSDS, load_mvdream_components
+from textmesh4d.guidance.prompts import check_prompt
+from textmesh4d.guidance.score_distillation import (
+    DiffusionComponents,
+    WeightSource,
+    place,
+    resolve_dtype,
+)
+from textmesh4d.guidance.sds import SDSConfig, StableDiffusionSDS
+from textmesh4d.guidance.tiny import TinyKind, tiny_components
+from textmesh4d.guidance.video import VideoSDS, VideoSDSConfig
+from textmesh4d.guidance.vsd import VSD, VSDConfig
+
+PriorConfig = SDSConfig | MVDreamConfig | VSDConfig | VideoSDSConfig
+"""The config types :func:`build_guidance` accepts."""
+
+_TINY_KIND = {
+    SDSConfig: TinyKind.SD,
+    VSDConfig: TinyKind.SD,
+    MVDreamConfig: TinyKind.MVDREAM,
+    VideoSDSConfig: TinyKind.VIDEO,
+}
+
+
+def required_models(config: PriorConfig) -> list[tuple[str, str | None]]:
+    """(hub id or path, file name or None for a folder) of every model ``config`` loads."""
+    if config.weights is WeightSource.TINY_RANDOM:
+        return []
+    models: list[tuple[str, str | None]] = [(config.model, None)]
+    if isinstance(config, MVDreamConfig) and config.checkpoint is not None:
+        models.append((config.checkpoint, config.checkpoint_file))
+    if isinstance(config, VSDConfig) and config.lora_model not in (None, config.model):
+        models.append((config.lora_model, None))
+    return models
+
+
+def check_models(*configs: PriorConfig) -> None:
+    """Raise ModelNotAvailableError (naming the model and the download command) if any is missing."""
+    for config in configs:
+        ensure_available(required_models(config))
+
+
+def _components(config: PriorConfig, model: str, device: torch.device) -> DiffusionComponents:
+    if config.weights is WeightSource.TINY_RANDOM:
+        seed = config.seed if config.seed is not None else 0
+        parts = tiny_components(_TINY_KIND[type(config)], seed)
+        dtype = resolve_dtype(config.precision, device)
+        place(parts.unet, device, dtype)
+        place(parts.vae, device, dtype)
+        place(parts.text_encoder, device)
+        return parts
+    dtype = resolve_dtype(config.precision, device)
+    if isinstance(config, MVDreamConfig):
+        return load_mvdream_components(config, dtype, device)
+    return load_diffusion_components(model, dtype=dtype, device=device)
+
+
+def build_guidance(
+    config: PriorConfig, prompt: str, *, device: torch.device | str | None = None
+) -> Guidance:
+    """The guidance ``config`` describes, conditioned on ``prompt``, its models on ``device``.
+
+    ``device`` defaults to the CPU; the guidance moves itself to the frames' device on a call
+    if they differ. Raises ModelNotAvailableError (missing weights) or ConfigError (empty
+    prompt, unknown config) before anything is optimized.
+    """
+    check_prompt(prompt)
+    device = torch.device(device or "cpu")
+    if not isinstance(config, (SDSConfig, MVDreamConfig, VSDConfig, VideoSDSConfig)):
+        raise ConfigError(f"no guidance is built from {type(config).__name__}")
+    check_models(config)
+    parts = _components(config, config.model, device)
+    if isinstance(config, SDSConfig):
+        guidance = StableDiffusionSDS(parts, prompt, config)
+    elif isinstance(config, MVDreamConfig):
+        guidance = MVDreamSDS(parts, prompt, config)
+    elif isinstance(config, VSDConfig):
+        lora = None
+        if (
+            config.lora_model not in (None, config.model)
+            and config.weights is WeightSource.PRETRAINED
+        ):
+            lora = load_diffusion_components(
+                config.lora_model, dtype=resolve_dtype(config.precision, device), device=device
+            )
+        guidance = VSD(parts, prompt, config, lora)
+    else:
+        guidance = VideoSDS(parts, prompt, config)
+    return guidance.to(device)
