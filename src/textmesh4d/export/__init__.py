@@ -1,1 +1,45 @@
-"""textmesh4d.export."""
+"""Exports of 4D meshes: animated glTF (.glb), USD, OBJ sequences, previews, a viewer.
+
+Public API::
+
+    from textmesh4d.export import MeshSequence, write_all, read_sequence
+    seq = MeshSequence(mesh, frames, fps=24.0)        # frames (L,V,3) in the mesh's units
+    paths = write_all(seq, "out/", force=False)        # {"glb": out/animation.glb, ...}
+    back = read_sequence(paths["glb"])                 # user units, seams welded back
+    convert_sequence("frames_obj/", "animation.glb")   # any readable format → any format
+    with serve("out/") as server: print(server.url)    # the browser viewer
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "MeshSequence": "sequence",
+    "write_glb": "gltf",
+    "read_glb": "gltf",
+    "write_usd": "usd",
+    "read_usd": "usd",
+    "write_obj_sequence": "obj_sequence",
+    "read_obj_sequence": "obj_sequence",
+    "PreviewConfig": "preview",
+    "write_videos": "preview",
+    "write_contact_sheet": "preview",
+    "contact_sheet": "preview",
+    "FORMATS": "convert",
+    "read_sequence": "convert",
+    "write_sequence": "convert",
+    "write_all": "convert",
+    "convert_sequence": "convert",
+    "ViewerServer": "viewer_server",
+    "serve": "viewer_server",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    # Lazy: importing textmesh4d.export loads no pxr, renderer or HTTP server until used.
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,160 @@
+"""The viewer: what the local server serves (and refuses), and the page end to end in headless
+Chromium: it loads the GLB without console errors and the frame slider changes the picture."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from textmesh4d.errors import ExportError
+from textmesh4d.export import MeshSequence, serve, write_glb
+from textmesh4d.geometry.mesh import Mesh
+from textmesh4d.geometry.primitives import grid_uv
+
+CHROMIUM = Path("/usr/bin/chromium")
+# Headless Chromium has no GPU here: WebGL runs on SwiftShader through ANGLE. --no-sandbox
+# because the tests may run as root (in containers and CI).
+CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
+
+
+def waving_flag(frames: int = 8) -> MeshSequence:
+    v, f, uvs, uv_faces = grid_uv(8, 6)
+    r, c = torch.meshgrid(torch.arange(32), torch.arange(32), indexing="ij")
+    tex = (((r // 4) + (c // 4)) % 2).float()[..., None].repeat(1, 1, 3) * 0.8 + 0.1
+    out = [
+        torch.stack(
+            [v[:, 0], v[:, 1], 0.4 * torch.sin(2.5 * v[:, 0] + 2 * math.pi * i / frames)], 1
+        )
+        for i in range(frames)
+    ]
+    return MeshSequence(Mesh(v, f, uvs, uv_faces, tex), torch.stack(out), fps=12.0)
+
+
+def get(url: str) -> tuple[int, bytes]:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as resp:
+            return resp.status, resp.read()
+    except urllib.error.HTTPError as err:
+        return err.code, b""
+
+
+def test_server_serves_the_folder_and_three_only(tmp_path):
+    folder = tmp_path / "run ü"
+    glb = write_glb(waving_flag(2), folder / "flag é.glb")
+    (tmp_path / "secret.txt").write_text("outside")
+    with serve(glb) as server:
+        assert server.url.startswith("http://127.0.0.1:")
+        status, body = get(server.url + "files.json")
+        assert status == 200 and json.loads(body) == {
+            "files": ["flag é.glb"],
+            "default": "flag é.glb",
+        }
+        status, body = get(server.url + "files/flag%20%C3%A9.glb")
+        assert status == 200 and body == glb.read_bytes()
+        status, body = get(server.url)
+        assert status == 200 and b'"three": "./vendor/three/build/three.module.js"' in body
+        assert get(server.url + "vendor/three/build/three.module.js")[0] == 200
+        assert get(server.url + "vendor/three/examples/jsm/controls/OrbitControls.js")[0] == 200
+        for outside in (
+            "files/../secret.txt",
+            "files/%2e%2e/secret.txt",
+            "vendor/three/package.json",
+            "files//etc/passwd",
+        ):
+            assert get(server.url + outside)[0] == 404, outside
+        rebound = urllib.request.Request(
+            server.url + "files.json", headers={"Host": "evil.example:80"}
+        )
+        with pytest.raises(urllib.error.HTTPError, match="403"):
+            urllib.request.urlopen(rebound, timeout=10)
+    with pytest.raises(ExportError, match="no such file"):
+        serve(tmp_path / "missing.glb")
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_page_plays_the_glb_in_headless_chromium(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    glb = write_glb(waving_flag(8), tmp_path / "flag.glb")
+    problems: list[str] = []
+    with serve(tmp_path) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 480, "height": 360})
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(str(e)))
+            page.goto(server.url)
+            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
+            assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text(
+                "#status"
+            )
+            assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
+            assert page.inner_text("#status") == glb.name
+            page.click("#play")  # pause the playback
+            assert page.inner_text("#play") == "Play"
+
+            def shot(path: Path) -> np.ndarray:
+                page.wait_for_timeout(100)  # a few animation frames: the canvas shows the new state
+                return np.asarray(
+                    Image.open(
+                        io.BytesIO(page.locator("#view canvas").screenshot(path=path))
+                    ).convert("RGB"),
+                    float,
+                )
+
+            page.fill("#frame", "0")
+            first = shot(tmp_path / "frame_0.png")
+            assert page.inner_text("#counter") == "frame 1 / 8"
+            page.fill("#frame", "4")
+            middle = shot(tmp_path / "frame_4.png")
+            assert page.inner_text("#counter") == "frame 5 / 8"
+            page.fill("#frame", "0")
+            again = shot(tmp_path / "frame_0_again.png")
+            page.check("#wireframe")
+            wire = shot(tmp_path / "wireframe.png")
+        finally:
+            browser.close()
+    assert problems == []
+    background = np.array([0xD8, 0xD8, 0xD8], float)
+    assert (np.abs(first - background).sum(-1) > 30).mean() > 0.05  # the mesh is in the picture
+    changed = (np.abs(middle - first).sum(-1) > 30).mean()
+    assert changed > 0.02  # moving the slider moves the mesh
+    assert (np.abs(again - first).sum(-1) > 30).mean() < 0.1 * changed  # and frame 0 comes back
+    assert np.abs(wire - first).mean() > 1.0
+    assert (tmp_path / "frame_4.png").is_file()
+
+
+def test_view_command_serves_until_stopped(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    write_glb(waving_flag(2), tmp_path / "flag.glb")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    cmd = [sys.executable, "-m", "textmesh4d", "view", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("viewer at http://127.0.0.1:"), (
+            proc.stderr.read() if proc.poll() is not None else line
+        )
+        url = line.split()[2]
+        status, body = get(url + "files.json")
+        assert status == 200 and json.loads(body)["default"] == "flag.glb"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+    assert proc.returncode == 0

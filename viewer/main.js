@@ -1,0 +1,158 @@
+// textmesh4d viewer: loads an animated GLB (one morph target per frame, a weights
+// animation) and plays it. Controls: play/pause, frame slider, orbit, wireframe toggle.
+// The page is served by `textmesh4d view`; `files.json` names the GLB to open, and
+// `?file=NAME` picks another one in the served folder.
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+
+const ui = {
+  view: document.getElementById("view"),
+  status: document.getElementById("status"),
+  play: document.getElementById("play"),
+  frame: document.getElementById("frame"),
+  counter: document.getElementById("counter"),
+  wireframe: document.getElementById("wireframe"),
+};
+
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+ui.view.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0xd8d8d8);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x666666, 1.5));
+const camera = new THREE.PerspectiveCamera(40, 1, 0.01, 1000);
+const headlight = new THREE.DirectionalLight(0xffffff, 1.5);
+headlight.position.set(0.5, 1, 1);
+camera.add(headlight);
+scene.add(camera);
+const controls = new OrbitControls(camera, renderer.domElement);
+controls.enableDamping = true;
+
+const state = { mixer: null, action: null, frames: 1, fps: 24, playing: false, timer: new THREE.Timer() };
+
+function resize() {
+  const { clientWidth: w, clientHeight: h } = ui.view;
+  renderer.setSize(w, h, false);
+  camera.aspect = w / Math.max(h, 1);
+  camera.updateProjectionMatrix();
+}
+window.addEventListener("resize", resize);
+
+function currentFrame() {
+  if (!state.action) return 0;
+  return Math.min(state.frames - 1, Math.round(state.action.time * state.fps));
+}
+
+function showFrame() {
+  const i = currentFrame();
+  ui.frame.value = String(i);
+  ui.counter.textContent = `frame ${i + 1} / ${state.frames}`;
+}
+
+function setPlaying(playing) {
+  state.playing = playing && state.action !== null;
+  if (state.action) state.action.paused = !state.playing;
+  ui.play.textContent = state.playing ? "Pause" : "Play";
+}
+
+function setFrame(i) {
+  setPlaying(false);
+  if (state.action) {
+    state.action.time = Math.max(0, Math.min(state.frames - 1, i)) / state.fps;
+    state.mixer.update(0); // a paused action is still evaluated at its time
+  }
+  showFrame();
+}
+
+function frameCamera(root) {
+  // the bounding box of every frame in world space (three's own box adds up all morph
+  // deltas, which overestimates it), so the mesh stays in view while it moves
+  const box = new THREE.Box3();
+  const p = new THREE.Vector3();
+  root.updateMatrixWorld(true);
+  root.traverse((obj) => {
+    if (!obj.isMesh) return;
+    const base = obj.geometry.attributes.position;
+    const targets = obj.geometry.morphAttributes.position ?? [];
+    const relative = obj.geometry.morphTargetsRelative;
+    for (let v = 0; v < base.count; v++) {
+      box.expandByPoint(p.fromBufferAttribute(base, v).applyMatrix4(obj.matrixWorld));
+      for (const t of targets) {
+        p.fromBufferAttribute(t, v);
+        if (relative) p.x += base.getX(v), p.y += base.getY(v), p.z += base.getZ(v);
+        box.expandByPoint(p.applyMatrix4(obj.matrixWorld));
+      }
+    }
+  });
+  const center = box.getCenter(new THREE.Vector3());
+  const radius = Math.max(box.getSize(new THREE.Vector3()).length() / 2, 1e-6);
+  const distance = (1.2 * radius) / Math.sin(THREE.MathUtils.degToRad(camera.fov / 2));
+  camera.position.copy(center).add(new THREE.Vector3(0, 0.35, 1).normalize().multiplyScalar(distance));
+  camera.near = distance / 100;
+  camera.far = distance * 10;
+  camera.updateProjectionMatrix();
+  controls.target.copy(center);
+  controls.update();
+}
+
+async function load() {
+  const listing = await (await fetch("files.json")).json();
+  const file = new URLSearchParams(location.search).get("file") ?? listing.default;
+  if (!file) throw new Error("no .glb file in the served folder");
+  const url = "files/" + file.split("/").map(encodeURIComponent).join("/");
+  const gltf = await new GLTFLoader().loadAsync(url);
+  scene.add(gltf.scene);
+  let morphCount = 0;
+  gltf.scene.traverse((obj) => {
+    if (obj.isMesh && obj.morphTargetInfluences) morphCount = Math.max(morphCount, obj.morphTargetInfluences.length);
+  });
+  const clip = gltf.animations[0] ?? null;
+  const fps = gltf.parser.json.meshes?.[0]?.extras?.textmesh4d?.fps;
+  state.frames = Math.max(1, morphCount);
+  state.fps = fps ?? (clip && clip.duration > 0 && state.frames > 1 ? (state.frames - 1) / clip.duration : 24);
+  if (clip) {
+    state.mixer = new THREE.AnimationMixer(gltf.scene);
+    state.action = state.mixer.clipAction(clip);
+    state.action.play();
+  }
+  frameCamera(gltf.scene);
+  ui.frame.max = String(state.frames - 1);
+  ui.frame.disabled = ui.play.disabled = state.action === null;
+  document.title = `${file} – textmesh4d viewer`;
+  ui.status.textContent = file;
+  setPlaying(true);
+  showFrame();
+}
+
+ui.play.addEventListener("click", () => setPlaying(!state.playing));
+ui.frame.addEventListener("input", () => setFrame(Number(ui.frame.value)));
+ui.wireframe.addEventListener("change", () => {
+  scene.traverse((obj) => {
+    if (obj.isMesh) for (const m of [obj.material].flat()) m.wireframe = ui.wireframe.checked;
+  });
+});
+
+function tick() {
+  state.timer.update();
+  const dt = state.timer.getDelta();
+  if (state.mixer && state.playing) {
+    state.mixer.update(dt);
+    showFrame();
+  }
+  controls.update();
+  renderer.render(scene, camera);
+}
+
+resize();
+renderer.setAnimationLoop(tick);
+// For scripted use (the end-to-end test): the frame count, the rate and a frame setter.
+window.viewer = { setFrame, setPlaying, get frames() { return state.frames; }, get fps() { return state.fps; } };
+load().then(
+  () => { document.body.dataset.state = "ready"; },
+  (err) => {
+    document.body.dataset.state = "error";
+    ui.status.textContent = `cannot open the animation: ${err.message}`;
+    console.error(err);
+  },
+);
