@@ -1,0 +1,267 @@
+"""Benchmark of the batched Poisson solve against a per-frame SciPy reference.
+
+For tori of about 10k, 40k and 160k faces (and the 70k-face, 16-frame case of the
+project's speed target) and L = 1, 16, 64 frames it measures
+
+- setup: building the solver (assembly + factorization);
+- forward: ``PoissonSolver.solve`` of L random Jacobian fields (float32, autograd on);
+- forward+backward: the same plus the backward pass of a random output gradient;
+- peak memory: the worker process's peak resident memory above what it held before setup;
+
+and the same for a straightforward reference: the same pinned system factored once with
+``scipy.sparse.linalg.splu`` (default options), then one frame at a time: right-hand side
+GᵀMJ, solve, centring; backward: centring, solve, MG·y. Every case runs in a fresh
+process (so peak memory is per case) with the given number of threads.
+
+    PYTHONPATH=src python benchmarks/poisson.py           # full table (about 5 minutes)
+    PYTHONPATH=src python benchmarks/poisson.py --quick   # 10k faces, L = 1 and 16
+    PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# (n_major, n_minor) of the torus: 2·n_major·n_minor faces.
+MESHES = {10_000: (100, 50), 40_000: (200, 100), 70_000: (264, 132), 160_000: (400, 200)}
+FULL_CASES = [(f, frames) for f in (10_000, 40_000, 160_000) for frames in (1, 16, 64)]
+FULL_CASES.insert(6, (70_000, 16))
+QUICK_CASES = [(10_000, 1), (10_000, 16)]
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _timed(fn, repeats: int) -> float:
+    """Median seconds of ``repeats`` calls after one warm-up; one call when the warm-up took
+    over a second (long cases are stable and would dominate the run time)."""
+    start = time.perf_counter()
+    fn()  # warm-up: first-call allocations and lazy initialization
+    if time.perf_counter() - start > 1.0:
+        repeats = 1
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _worker(method: str, target_faces: int, frames: int, repeats: int) -> dict:
+    import numpy as np
+    import scipy.sparse
+    import scipy.sparse.linalg
+    import torch
+
+    from textmesh4d.geometry import PoissonSolver, operators, primitives
+
+    torch.manual_seed(0)
+    vertices, faces = primitives.torus(*MESHES[target_faces])
+    num_vertices, num_faces = len(vertices), len(faces)
+    jac = torch.eye(3) + 0.1 * torch.randn(frames, num_faces, 3, 3)
+    grad_out = torch.randn(frames, num_vertices, 3)
+    baseline = _rss_mib()
+    result = {"method": method, "faces": num_faces, "vertices": num_vertices, "frames": frames}
+
+    if method == "batched":
+        start = time.perf_counter()
+        solver = PoissonSolver(vertices, faces)
+        result["setup_s"] = time.perf_counter() - start
+        result["backend"] = solver.backend
+
+        def forward():
+            return solver.solve(jac.requires_grad_())
+
+        def forward_backward():
+            j = jac.detach().requires_grad_()
+            solver.solve(j).backward(grad_out)
+            return j.grad
+
+    else:
+        start = time.perf_counter()
+        rest = vertices.double()
+        labels = operators.connected_components(faces, num_vertices).numpy()
+        pinned = np.unique(labels, return_index=True)[1]
+        lap = operators.cotangent_laplacian(rest, faces)
+        i, j = lap.indices().numpy()
+        values = lap.values().numpy().copy()
+        values[np.isin(i, pinned) | np.isin(j, pinned)] = 0.0
+        values[(i == j) & np.isin(i, pinned)] = 1.0
+        system = scipy.sparse.csc_matrix((values, (i, j)), shape=lap.shape)
+        lu = scipy.sparse.linalg.splu(system)
+        grad_op = operators.gradient_operator_scipy(rest, faces)
+        areas = operators.face_areas(rest, faces).numpy().repeat(3)
+        weighted_grad = scipy.sparse.diags(areas) @ grad_op
+        divergence = weighted_grad.T.tocsr()
+        weighted_grad = weighted_grad.tocsr()
+        vertex_area = operators.vertex_areas(rest, faces).numpy()
+        weights = vertex_area / np.bincount(labels, vertex_area)[labels]
+        result["setup_s"] = time.perf_counter() - start
+        result["backend"] = "scipy splu, per frame"
+
+        num_components = int(labels.max()) + 1
+
+        def component_sums(x):
+            return np.stack(
+                [np.bincount(labels, x[:, c], minlength=num_components) for c in range(3)], 1
+            )
+
+        rest_centroid = component_sums(weights[:, None] * rest.numpy())
+
+        def centre(x):
+            return x - component_sums(weights[:, None] * x)[labels]
+
+        def centre_adjoint(g):
+            return g - weights[:, None] * component_sums(g)[labels]
+
+        def forward():
+            out = []
+            for frame in jac.detach():
+                cols = frame.double().transpose(1, 2).reshape(-1, 3).numpy()
+                b = divergence @ cols
+                b[pinned] = 0.0
+                out.append(torch.from_numpy(centre(lu.solve(b)) + rest_centroid[labels]).float())
+            return torch.stack(out)
+
+        def forward_backward():
+            forward()
+            grads = []
+            for g in grad_out:
+                h = centre_adjoint(g.double().numpy())
+                h[pinned] = 0.0
+                y = weighted_grad @ lu.solve(h)  # (3F,3): rows (f,k), columns c
+                grads.append(
+                    torch.from_numpy(y.reshape(num_faces, 3, 3).transpose(0, 2, 1)).float()
+                )
+            return torch.stack(grads)
+
+    # Both methods see the same seeded inputs: equal checksums show they solve the same problem.
+    result["checksum"] = float((forward().double() * grad_out.double()).sum())
+    result["forward_s"] = _timed(forward, repeats)
+    result["forward_backward_s"] = _timed(forward_backward, repeats)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    result["peak_mib"] = peak - baseline
+    return result
+
+
+def _run_case(method: str, faces: int, frames: int, repeats: int, threads: int) -> dict:
+    env = dict(os.environ)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = str(threads)
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    args = json.dumps(
+        {"method": method, "faces": faces, "frames": frames, "repeats": repeats, "threads": threads}
+    )
+    proc = subprocess.run(
+        [sys.executable, __file__, "--worker", args],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(
+            f"{method} {faces} faces × {frames} frames failed:\n{proc.stderr[-2000:]}"
+        )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _table(rows: list[dict]) -> str:
+    head = (
+        "| faces | L | setup s (ours / ref) | forward s (ours / ref) | speed-up | "
+        "fwd+bwd s (ours / ref) | speed-up | peak MiB (ours / ref) |\n"
+        "|---:|---:|---:|---:|---:|---:|---:|---:|"
+    )
+    lines = [head]
+    for r in rows:
+        o, s = r["batched"], r["reference"]
+        lines.append(
+            f"| {o['faces']} | {o['frames']} | {o['setup_s']:.3f} / {s['setup_s']:.3f} | "
+            f"{o['forward_s']:.3f} / {s['forward_s']:.3f} | {s['forward_s'] / o['forward_s']:.1f}× | "
+            f"{o['forward_backward_s']:.3f} / {s['forward_backward_s']:.3f} | "
+            f"{s['forward_backward_s'] / o['forward_backward_s']:.1f}× | "
+            f"{o['peak_mib']:.0f} / {s['peak_mib']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="only 10k faces, L = 1 and 16")
+    parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --json file")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="threads per worker (BLAS, OpenMP, torch)"
+    )
+    parser.add_argument(
+        "--case",
+        action="append",
+        metavar="FACES:FRAMES",
+        help=f"run only this case (repeatable); FACES one of {sorted(MESHES)}",
+    )
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.worker:
+        spec = json.loads(args.worker)
+        import torch
+
+        torch.set_num_threads(spec["threads"])
+        print(json.dumps(_worker(spec["method"], spec["faces"], spec["frames"], spec["repeats"])))
+        return
+
+    from tqdm import tqdm
+
+    from textmesh4d.fileio import check_writable, write_json
+
+    if args.json:
+        check_writable(args.json, args.force)
+    cases = QUICK_CASES if args.quick else FULL_CASES
+    if args.case:
+        try:
+            cases = [tuple(int(n) for n in c.split(":")) for c in args.case]
+        except ValueError:
+            parser.error("--case takes FACES:FRAMES, e.g. 70000:16")
+        if any(len(c) != 2 or c[0] not in MESHES or c[1] < 1 for c in cases):
+            parser.error(f"--case FACES:FRAMES with FACES one of {sorted(MESHES)}, FRAMES ≥ 1")
+    repeats = 1 if args.quick else args.repeats
+    rows = []
+    for faces, frames in tqdm(cases, desc="poisson benchmark", unit="case"):
+        rows.append(
+            {
+                m: _run_case(m, faces, frames, repeats, args.threads)
+                for m in ("batched", "reference")
+            }
+        )
+    for r in rows:
+        a, b = r["batched"]["checksum"], r["reference"]["checksum"]
+        r["checksum_rel_diff"] = abs(a - b) / max(abs(a), 1e-30)
+        if r["checksum_rel_diff"] > 1e-5:
+            print(
+                f"warning: outputs differ at {r['batched']['faces']} faces: {r['checksum_rel_diff']:.2e}"
+            )
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.threads} thread(s)/worker"
+    print(f"\n{machine}; median of {repeats} run(s) after one warm-up (1 run if over 1 s)\n")
+    print(_table(rows))
+    if args.json:
+        write_json(
+            args.json,
+            {"machine": machine, "repeats": repeats, "threads": args.threads, "cases": rows},
+        )
+
+
+if __name__ == "__main__":
+    main()

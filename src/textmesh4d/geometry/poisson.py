@@ -1,0 +1,386 @@
+"""Differentiable Poisson solve: per-face Jacobians → vertex positions.
+
+For a rest mesh (V, F) and one 3×3 matrix J_f per face, the solver returns the vertex
+positions Φ (V,3) that minimize
+
+    E(Φ) = Σ_f |f| · ‖∇_f Φ − J_f‖²_F
+
+(after Neural Jacobian Fields), i.e. it solves the normal equations ``L Φ = Gᵀ M J`` with
+G the rest mesh's per-face gradient operator, M its face areas and L = GᵀMG its cotangent
+Laplacian (see :mod:`textmesh4d.geometry.operators`).
+
+Conventions
+-----------
+- **Jacobian layout.** ``J[f]`` maps rest tangent vectors to deformed ones:
+  ``J[f][c, k] = ∂Φ_c/∂x_k`` (rows: output coordinate, columns: rest coordinate), so
+  ``J[f] @ (x_b − x_a)`` is the deformed edge for an edge (a, b) of face f. The identity
+  is the rest shape. :meth:`PoissonSolver.jacobians` produces exactly this layout, and
+  only the tangent part of J matters (``J n_f`` for the rest normal n_f is ignored).
+- **Translation.** E is blind to a translation of each connected component. Internally
+  one vertex per component is pinned (its row and column replaced by the identity), so
+  the system is symmetric positive definite on single-part, multi-part and open meshes.
+  Afterwards each component is translated so that its **area-weighted centroid** (weights:
+  the rest mesh's barycentric vertex areas) equals the rest mesh's. Consequences:
+  J = I gives back the rest vertices; a constant rotation or scale J = A gives
+  ``c + A (x − c)`` per component, c the component's area-weighted centroid; for any
+  vertex map Φ', ``solve(jacobians(Φ'))`` is Φ' moved to the rest centroid per component.
+- **Vertices in no face** (or only in degenerate faces) are components of their own and
+  keep their rest positions; the constructor warns about them.
+- **Precision and devices.** Everything is assembled, factored and solved in float64 on
+  the rest mesh's device; :meth:`~PoissonSolver.solve` returns the Jacobians' dtype.
+
+Backends: ``cholespy`` (sparse Cholesky, CPU and CUDA tensors) and ``scipy`` (SuperLU in
+symmetric mode, on the CPU; CUDA inputs are copied to the CPU and back). ``auto`` uses
+cholespy when it is installed and falls back to scipy, with a warning, if it fails. The
+fixed sparse products (GᵀM and MG) run in SciPy on the CPU, one field at a time, and as
+torch CSR products elsewhere.
+"""
+
+from __future__ import annotations
+
+import warnings
+import weakref
+from typing import Literal
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from textmesh4d.errors import ConfigError, MeshError
+from textmesh4d.geometry import operators
+
+Backend = Literal["auto", "cholespy", "scipy"]
+
+# cholespy's CUDA solver accepts at most 128 right-hand sides per call.
+_CUDA_MAX_RHS = 128
+
+
+class _CholespyFactor:
+    """Sparse Cholesky factor of an SPD matrix given as coalesced COO, on the values' device."""
+
+    def __init__(self, n: int, rows: Tensor, cols: Tensor, values: Tensor) -> None:
+        import cholespy
+
+        solver = cholespy.CholeskySolverD(
+            n,
+            rows.to(torch.int32).contiguous(),
+            cols.to(torch.int32).contiguous(),
+            values.contiguous(),
+            cholespy.MatrixType.COO,
+        )
+        # Held in a box that a finalizer empties at interpreter exit: a factor still alive when
+        # the extension module is torn down would otherwise be reported as a leak.
+        self._box = [solver]
+        weakref.finalize(self, self._box.clear)
+        self._max_rhs = _CUDA_MAX_RHS if values.device.type == "cuda" else None
+
+    def solve(self, b: Tensor) -> Tensor:
+        """x (n,K) with A x = b for b (n,K) float64 on the factor's device."""
+        step = self._max_rhs or b.shape[1]
+        x = torch.empty_like(b)
+        for start in range(0, b.shape[1], step):
+            chunk = b[:, start : start + step].contiguous()
+            out = torch.empty_like(chunk)
+            self._box[0].solve(chunk, out)
+            x[:, start : start + step] = out
+        return x
+
+
+class _ScipyFactor:
+    """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots, AᵀA+A ordering)."""
+
+    def __init__(self, n: int, rows: Tensor, cols: Tensor, values: Tensor) -> None:
+        matrix = scipy.sparse.csc_matrix(
+            (values.cpu().numpy(), (rows.cpu().numpy(), cols.cpu().numpy())), shape=(n, n)
+        )
+        self._lu = scipy.sparse.linalg.splu(
+            matrix,
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+
+    def solve(self, b: Tensor) -> Tensor:
+        """x (n,K) with A x = b for b (n,K) float64 on any device."""
+        x = self._lu.solve(np.ascontiguousarray(b.cpu().numpy()))
+        return torch.from_numpy(np.ascontiguousarray(x)).to(b.device)
+
+
+class _SparseMatrix:
+    """A fixed float64 sparse matrix A (n,m), applied to every row of a dense (N,m) tensor.
+
+    On the CPU each row is one SciPy CSR mat-vec on a zero-copy NumPy view, written straight
+    into the output (any float dtype): no layout copies, cache-sized working sets. Elsewhere
+    it is one torch CSR product.
+    """
+
+    def __init__(self, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        if values.device.type == "cpu":
+            self._scipy = scipy.sparse.csr_matrix(
+                (values.numpy(), (rows.numpy(), cols.numpy())), shape=shape
+            )
+            self._torch = None
+        else:
+            self._scipy = None
+            coo = torch.sparse_coo_tensor(
+                torch.stack([rows, cols]), values, shape, check_invariants=False
+            ).coalesce()
+            with warnings.catch_warnings():
+                # torch flags every CSR construction as beta; CSR is its fast product format.
+                warnings.simplefilter("ignore", UserWarning)
+                self._torch = coo.to_sparse_csr()
+
+    def apply_rows(self, x: Tensor, dtype: torch.dtype) -> Tensor:
+        """(N,n) in ``dtype``: row i is A @ x[i] for x (N,m) of any float dtype."""
+        if self._torch is not None:
+            return (self._torch @ x.to(torch.float64).T).T.to(dtype).contiguous()
+        out = torch.empty(x.shape[0], self.shape[0], dtype=dtype)
+        out_np, x_np = out.numpy(), x.detach().numpy()
+        for i in range(x.shape[0]):
+            out_np[i] = self._scipy @ x_np[i].astype(np.float64, copy=False)
+        return out
+
+
+class _PoissonFunction(torch.autograd.Function):
+    """Jacobians (N,F,3,3) → vertices (N,V,3), both in the Jacobians' dtype.
+
+    The map is affine, ``x = S K⁻¹ Z D j + c``, with D = GᵀM acting on each field's 9F
+    entries in their own memory order, Z zeroing the pinned rows, K the pinned Laplacian,
+    S the per-component centring and c the rest centroids. The N fields are solved as the
+    3N float64 columns of one right-hand side. K⁻¹ and Z commute and K is symmetric, so
+    the adjoint ``Dᵀ Z K⁻¹ Sᵀ`` reuses the same factor.
+    """
+
+    @staticmethod
+    def forward(ctx, jac: Tensor, solver: PoissonSolver) -> Tensor:
+        ctx.solver = solver
+        num = jac.shape[0]
+        num_vertices = solver.num_vertices
+        b = solver._divergence.apply_rows(jac.reshape(num, -1), torch.float64)  # (N, 3V)
+        b = b.view(num, num_vertices, 3).transpose(0, 1).reshape(num_vertices, 3 * num)
+        x = solver._solve_pinned(b)
+        x = x - solver._component_mean(x)
+        x = x.view(num_vertices, num, 3) + solver._rest_centroids[solver.component_labels][:, None]
+        out = torch.empty(num, num_vertices, 3, dtype=jac.dtype, device=jac.device)
+        return out.copy_(x.transpose(0, 1))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None]:
+        solver = ctx.solver
+        num, num_vertices = grad_out.shape[:2]
+        g = torch.empty(num_vertices, num, 3, dtype=torch.float64, device=grad_out.device)
+        g = g.copy_(grad_out.transpose(0, 1)).view(num_vertices, 3 * num)
+        g = g - solver._weights[:, None] * solver._component_sum(g)[solver.component_labels]
+        y = solver._solve_pinned(g).view(num_vertices, num, 3).transpose(0, 1).reshape(num, -1)
+        grad_jac = solver._weighted_gradient.apply_rows(y, grad_out.dtype)  # (N, 9F)
+        return grad_jac.view(num, solver.num_faces, 3, 3), None
+
+
+class PoissonSolver:
+    """Factored Poisson system of one rest mesh; solves many Jacobian fields against it.
+
+    Args:
+        vertices: (V,3) float rest positions (any float dtype; the factor's device).
+        faces: (F,3) long.
+        backend: ``"cholespy"``, ``"scipy"`` or ``"auto"`` (see the module docstring).
+
+    Raises:
+        MeshError: malformed vertices or faces (shape, dtype, NaN/Inf, index range).
+        ConfigError: an unknown backend, or ``"cholespy"`` asked for but not installed.
+    """
+
+    def __init__(self, vertices: Tensor, faces: Tensor, *, backend: Backend = "auto") -> None:
+        vertices, faces = _validated(vertices, faces)
+        if backend not in ("auto", "cholespy", "scipy"):
+            raise ConfigError(f"unknown Poisson backend {backend!r}; use auto, cholespy or scipy")
+        self.device = vertices.device
+        self.faces = faces
+        self.vertices = vertices.detach().clone()
+        rest = vertices.detach().to(torch.float64)
+        num_vertices = rest.shape[0]
+
+        grads = operators.hat_gradients(rest, faces)  # (F,3,3): ∇φ per corner
+        areas = operators.face_areas(rest, faces)
+        self._hat_gradients = grads
+
+        # Components through non-degenerate faces only: degenerate faces carry no stiffness,
+        # so a vertex held by nothing else must be pinned on its own.
+        live = (grads != 0).flatten(1).any(1)
+        self.component_labels = operators.connected_components(faces[live], num_vertices)
+        self.num_components = int(self.component_labels.max()) + 1
+        labels = self.component_labels
+        orphans = int(
+            torch.isin(torch.arange(num_vertices, device=faces.device), faces[live])
+            .logical_not()
+            .sum()
+        )
+        if orphans:
+            warnings.warn(
+                f"{orphans} vertices belong to no non-degenerate face; they keep their rest positions",
+                stacklevel=2,
+            )
+
+        # Centroid weights: barycentric areas normalized per component (uniform where a
+        # component has no area, e.g. an isolated vertex).
+        vertex_area = operators.vertex_areas(rest, faces)
+        comp_area = torch.zeros(self.num_components, dtype=torch.float64, device=self.device)
+        comp_area.index_add_(0, labels, vertex_area)
+        comp_count = torch.bincount(labels, minlength=self.num_components).to(torch.float64)
+        has_area = comp_area > 0
+        self._weights = torch.where(
+            has_area[labels],
+            vertex_area / torch.where(has_area, comp_area, 1.0)[labels],
+            1.0 / comp_count[labels],
+        )
+        self._rest_centroids = self._component_sum(self._weights[:, None] * rest)  # (C,3)
+
+        # Pin the lowest-index vertex of each component.
+        first = torch.full(
+            (self.num_components,), num_vertices, dtype=torch.long, device=self.device
+        )
+        self._pinned = first.scatter_reduce(
+            0, labels, torch.arange(num_vertices, device=self.device), "amin"
+        )
+        pinned_mask = torch.zeros(num_vertices, dtype=torch.bool, device=self.device)
+        pinned_mask[self._pinned] = True
+
+        rows, cols, values = operators.stiffness_entries(rest, faces)
+        keep = ~(pinned_mask[rows] | pinned_mask[cols])
+        rows = torch.cat([rows[keep], self._pinned])
+        cols = torch.cat([cols[keep], self._pinned])
+        values = torch.cat(
+            [values[keep], torch.ones(self.num_components, dtype=torch.float64, device=self.device)]
+        )
+        matrix = torch.sparse_coo_tensor(
+            torch.stack([rows, cols]), values, (num_vertices, num_vertices), check_invariants=False
+        ).coalesce()
+        self._factor, self.backend = _factorize(matrix, backend)
+
+        # D = GᵀM as a (3V, 9F) matrix between the memory orders of vertices (v, c) and of
+        # Jacobians (f, c, k), and its transpose MG; both stored so neither pass transposes.
+        gradient = operators.gradient_operator(rest, faces)
+        grad_row, vertex = gradient.indices()
+        face, k = grad_row // 3, grad_row % 3
+        weighted = gradient.values() * areas[face]
+        vert_idx = torch.cat([3 * vertex + c for c in range(3)])
+        jac_idx = torch.cat([9 * face + 3 * c + k for c in range(3)])
+        weighted = weighted.repeat(3)
+        self._divergence = _SparseMatrix(
+            vert_idx, jac_idx, weighted, (3 * num_vertices, 9 * len(faces))
+        )
+        self._weighted_gradient = _SparseMatrix(
+            jac_idx, vert_idx, weighted, (9 * len(faces), 3 * num_vertices)
+        )
+
+    @property
+    def num_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def num_faces(self) -> int:
+        return self.faces.shape[0]
+
+    def jacobians(self, vertices: Tensor) -> Tensor:
+        """Per-face Jacobians (..., F, 3, 3) of the vertex map rest → ``vertices`` (..., V, 3).
+
+        ``J[..., f, c, k] = ∂Φ_c/∂x_k`` on face f (tangent part only); differentiable;
+        returned in the dtype of ``vertices``.
+        """
+        if vertices.shape[-2:] != (self.num_vertices, 3):
+            raise MeshError(
+                f"vertices must have shape (..., {self.num_vertices}, 3), got {tuple(vertices.shape)}"
+            )
+        self._check_device(vertices)
+        corners = vertices.to(torch.float64)[..., self.faces, :]  # (..., F, corner, c)
+        jac = torch.einsum("...fic,fik->...fck", corners, self._hat_gradients)
+        return jac.to(vertices.dtype)
+
+    def solve(self, jacobians: Tensor) -> Tensor:
+        """Vertices (..., V, 3) whose per-face gradients best match ``jacobians`` (..., F, 3, 3).
+
+        Leading dimensions (frames) are solved together as extra right-hand sides of one
+        factored system. Differentiable (first order) w.r.t. ``jacobians``; the backward
+        pass is one more solve with the same factor. Returns the Jacobians' dtype.
+        """
+        if jacobians.shape[-3:] != (self.num_faces, 3, 3):
+            raise MeshError(
+                f"Jacobians must have shape (..., {self.num_faces}, 3, 3), got {tuple(jacobians.shape)}"
+            )
+        if not jacobians.is_floating_point():
+            raise MeshError(f"Jacobians must be floating point, got {jacobians.dtype}")
+        self._check_device(jacobians)
+        batch = jacobians.shape[:-3]
+        out = _PoissonFunction.apply(jacobians.reshape(-1, self.num_faces, 3, 3), self)
+        return out.reshape(*batch, self.num_vertices, 3)
+
+    # internals -------------------------------------------------------------------------
+
+    def _check_device(self, x: Tensor) -> None:
+        if x.device != self.device:
+            raise MeshError(
+                f"input is on {x.device} but the Poisson solver was built on {self.device}"
+            )
+
+    def _solve_pinned(self, b: Tensor) -> Tensor:
+        """K⁻¹ Z b for b (V,K) float64: pinned rows of b are zeroed, so they solve to 0."""
+        return self._factor.solve(b.index_fill(0, self._pinned, 0.0))
+
+    def _component_sum(self, x: Tensor) -> Tensor:
+        """Per-component sums (C,K) of the rows of x (V,K)."""
+        out = torch.zeros(self.num_components, x.shape[1], dtype=x.dtype, device=x.device)
+        return out.index_add_(0, self.component_labels, x)
+
+    def _component_mean(self, x: Tensor) -> Tensor:
+        """Area-weighted component centroid of x (V,K), broadcast back to (V,K)."""
+        return self._component_sum(self._weights[:, None] * x)[self.component_labels]
+
+
+def _validated(vertices, faces) -> tuple[Tensor, Tensor]:
+    vertices = torch.as_tensor(vertices)
+    faces = torch.as_tensor(faces, device=vertices.device)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not vertices.is_floating_point():
+        raise MeshError(
+            f"vertices must be a (V,3) float tensor, got {tuple(vertices.shape)} {vertices.dtype}"
+        )
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.is_floating_point() or faces.shape[0] == 0:
+        raise MeshError(
+            f"faces must be a non-empty (F,3) integer tensor, got {tuple(faces.shape)} {faces.dtype}"
+        )
+    if not torch.isfinite(vertices).all():
+        raise MeshError("vertices contain NaN or Inf")
+    faces = faces.long()
+    if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise MeshError(
+            f"face indices must lie in [0, {vertices.shape[0]}), got [{int(faces.min())}, {int(faces.max())}]"
+        )
+    return vertices, faces
+
+
+def _factorize(matrix: Tensor, backend: Backend):
+    """Factor the SPD ``matrix`` (coalesced COO) with the requested backend → (factor, name)."""
+    n = matrix.shape[0]
+    rows, cols = matrix.indices()
+    values = matrix.values()
+    if backend in ("auto", "cholespy"):
+        try:
+            import cholespy  # noqa: F401
+        except ImportError:
+            if backend == "cholespy":
+                raise ConfigError(
+                    "Poisson backend 'cholespy' needs the cholespy package: pip install cholespy"
+                ) from None
+        else:
+            try:
+                return _CholespyFactor(n, rows, cols, values), "cholespy"
+            except (ValueError, RuntimeError) as err:
+                if backend == "cholespy":
+                    raise MeshError(
+                        f"cholespy could not factor the Poisson system: {err}"
+                    ) from None
+                warnings.warn(f"cholespy failed ({err}); using the scipy backend", stacklevel=3)
+    return _ScipyFactor(n, rows, cols, values), "scipy"
