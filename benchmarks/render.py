@@ -1,0 +1,264 @@
+"""Benchmark of the differentiable renderer against DEODR.
+
+For latitude/longitude spheres of about 10k, 40k and 160k faces, at 128², 256² and 512²
+pixels, and batches of 1 and 16 views (orbit cameras, vertex colors, Lambert shading,
+antialiasing on) it measures per frame
+
+- forward: ``render(...)``;
+- forward+backward: the same plus the backward pass of a random image gradient w.r.t.
+  vertices and vertex colors;
+- peak memory: the worker process's peak resident memory above what it held before (CPU),
+  or ``torch.cuda.max_memory_allocated`` (CUDA);
+
+Times on CPU are the worker's CPU time (``time.process_time``, one thread by default), so
+other load on a shared machine does not inflate them; on CUDA, wall time after a sync.
+And, when ``deodr`` imports, DEODR's ``Scene3D.render`` / ``render_backward`` on the same
+meshes and views (CPU, one view at a time, its default back-face culling and edge
+overdraw antialiasing). Every case runs in a fresh process with the given number of
+threads, so memory is per case. Times are medians of ``--repeats`` runs after a warm-up.
+
+    python benchmarks/render.py                  # full table (a few minutes)
+    python benchmarks/render.py --quick          # 10k faces, 128² and 256², batch 1 and 16
+    python benchmarks/render.py --json out.json
+    python benchmarks/render.py --device cuda    # CUDA, when present
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# (n_lat, n_lon) of the sphere: 2·n_lon·(n_lat − 1) faces.
+MESHES = {10_000: (51, 98), 40_000: (101, 198), 160_000: (201, 398)}
+FULL_CASES = [(f, r, b) for f in MESHES for r in (128, 256, 512) for b in (1, 16)]
+QUICK_CASES = [(10_000, r, b) for r in (128, 256) for b in (1, 16)]
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _timed(fn, repeats: int, clock=time.perf_counter) -> float:
+    fn()  # warm-up: first-call allocations
+    times = []
+    for _ in range(repeats):
+        start = clock()
+        fn()
+        times.append(clock() - start)
+    return statistics.median(times)
+
+
+def _scene(target_faces: int, resolution: int, batch: int, device: str):
+    import torch
+
+    from textmesh4d.geometry.primitives import uv_sphere
+    from textmesh4d.render import Cameras
+
+    n_lat, n_lon = MESHES[target_faces]
+    vertices, faces = uv_sphere(n_lat, n_lon, radius=0.8)
+    g = torch.Generator().manual_seed(0)
+    colors = torch.rand(vertices.shape[0], 3, generator=g)
+    cams = Cameras.orbit(
+        torch.linspace(-10.0, 30.0, batch),
+        torch.linspace(0.0, 330.0, batch),
+        2.5,
+        40.0,
+        (resolution, resolution),
+    )
+    return vertices.to(device), faces.to(device), colors.to(device), cams.to(device)
+
+
+def _worker(
+    method: str, target_faces: int, resolution: int, batch: int, repeats: int, device: str
+) -> dict:
+    import torch
+
+    vertices, faces, colors, cams = _scene(target_faces, resolution, batch, device)
+    before = _peak_rss_mib()
+    # on CPU the worker's own CPU time: other load on a shared machine does not count
+    clock = time.perf_counter if device.startswith("cuda") else time.process_time
+    if method == "ours":
+        from textmesh4d.render import render
+
+        def forward():
+            with torch.no_grad():
+                render(vertices, faces, cams, vertex_colors=colors, shading="lambert")
+
+        grad = torch.rand(
+            batch, resolution, resolution, 3, generator=torch.Generator().manual_seed(1)
+        ).to(device)
+
+        def forward_backward():
+            v = vertices.clone().requires_grad_(True)
+            c = colors.clone().requires_grad_(True)
+            out = render(v, faces, cams, vertex_colors=c, shading="lambert")
+            out.rgb.backward(grad)
+
+        sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+        if device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        t_fwd = _timed(lambda: (forward(), sync()), repeats, clock)
+        t_both = _timed(lambda: (forward_backward(), sync()), repeats, clock)
+        if device.startswith("cuda"):
+            peak = torch.cuda.max_memory_allocated() / 2**20
+        else:
+            peak = _peak_rss_mib() - before
+    else:
+        import numpy as np
+        from deodr.differentiable_renderer import Camera, Scene3D
+        from deodr.triangulated_mesh import ColoredTriMesh
+
+        mesh = ColoredTriMesh(
+            faces.cpu().numpy(),
+            vertices.cpu().double().numpy(),
+            colors=colors.cpu().double().numpy(),
+        )
+        scene = Scene3D(sigma=1)
+        scene.set_mesh(mesh)
+        scene.set_background_color(np.ones(3))
+        scene.set_light(light_directional=np.array([0.0, 0.0, 0.7]), light_ambient=0.3)
+        ext = cams.extrinsics("opencv")[:, :3].cpu().double().numpy()
+        k = cams.intrinsics().cpu().double().numpy()
+        views = [Camera(ext[i], k[i], resolution, resolution) for i in range(batch)]
+        grad = np.random.default_rng(1).random((resolution, resolution, 3))
+
+        def forward():
+            for cam in views:
+                scene.render(cam)
+
+        def forward_backward():
+            for cam in views:
+                scene.render(cam)
+                scene.clear_gradients()
+                scene.render_backward(grad)
+
+        t_fwd = _timed(forward, repeats, clock)
+        t_both = _timed(forward_backward, repeats, clock)
+        peak = _peak_rss_mib() - before
+    return {
+        "method": method,
+        "faces": int(faces.shape[0]),
+        "resolution": resolution,
+        "batch": batch,
+        "device": device,
+        "forward_ms_per_frame": 1000.0 * t_fwd / batch,
+        "forward_backward_ms_per_frame": 1000.0 * t_both / batch,
+        "peak_mib": peak,
+    }
+
+
+def _run_case(method: str, target_faces: int, resolution: int, batch: int, args) -> dict | None:
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        method,
+        str(target_faces),
+        str(resolution),
+        str(batch),
+    ]
+    cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        print(
+            f"  {method} {target_faces} {resolution}² B={batch} failed:\n{done.stderr.strip()[-800:]}",
+            file=sys.stderr,
+        )
+        return None
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _deodr_available() -> bool:
+    try:
+        import deodr  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="10k faces at 128² and 256² only")
+    parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--device", default="cpu", help="device of our renderer (cpu, cuda)")
+    parser.add_argument("--no-deodr", action="store_true", help="skip DEODR even when installed")
+    parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        method, faces, res, batch = args.worker
+        print(
+            json.dumps(_worker(method, int(faces), int(res), int(batch), args.repeats, args.device))
+        )
+        return 0
+
+    cases = QUICK_CASES if args.quick else FULL_CASES
+    with_deodr = _deodr_available() and not args.no_deodr
+    if not with_deodr:
+        print(
+            "DEODR is not importable (pip install deodr): timing our renderer only", file=sys.stderr
+        )
+    rows: list[dict] = []
+    deodr_rows: dict[tuple[int, int], dict] = {}
+    header = (
+        f"{'faces':>7} {'res':>5} {'B':>3} | {'fwd ms/f':>9} {'f+b ms/f':>9} {'peak MiB':>9}"
+        f" | {'DEODR fwd':>9} {'DEODR f+b':>9} | {'fwd ratio':>9} {'f+b ratio':>9}"
+    )
+    print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"{args.threads} thread(s), device {args.device}")  # fmt: skip
+    print(header)
+    print("-" * len(header))
+    for target, res, batch in cases:
+        ours = _run_case("ours", target, res, batch, args)
+        if ours is None:
+            continue
+        ref = None
+        if with_deodr:
+            key = (target, res)
+            if (
+                key not in deodr_rows
+            ):  # DEODR renders one view at a time: per-frame cost is batch-free
+                deodr_rows[key] = _run_case("deodr", target, res, min(batch, 4), args) or {}
+            ref = deodr_rows[key] or None
+        row = dict(ours)
+        if ref:
+            row["deodr_forward_ms_per_frame"] = ref["forward_ms_per_frame"]
+            row["deodr_forward_backward_ms_per_frame"] = ref["forward_backward_ms_per_frame"]
+            row["deodr_peak_mib"] = ref["peak_mib"]
+        rows.append(row)
+        fmt = lambda x: f"{x:9.1f}" if x is not None else f"{'—':>9}"  # noqa: E731
+        d_f = row.get("deodr_forward_ms_per_frame")
+        d_b = row.get("deodr_forward_backward_ms_per_frame")
+        print(
+            f"{row['faces']:>7} {res:>4}² {batch:>3} | {fmt(row['forward_ms_per_frame'])} "
+            f"{fmt(row['forward_backward_ms_per_frame'])} {fmt(row['peak_mib'])} | {fmt(d_f)} {fmt(d_b)} | "
+            + (
+                f"{row['forward_ms_per_frame'] / d_f:9.2f} {row['forward_backward_ms_per_frame'] / d_b:9.2f}"
+                if d_f
+                else ""
+            )
+        )
+    if args.json:
+        from textmesh4d.fileio import write_json
+
+        write_json(args.json, {"threads": args.threads, "device": args.device, "cases": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,718 @@
+"""Differentiable triangle rasterization in pure PyTorch (nvdiffrast-style primitives).
+
+Four pure functions, batched over B views:
+
+- :func:`rasterize` — clip-space positions (B,V,4) and faces (F,3) → :class:`Fragments`:
+  per-pixel face id, perspective-correct barycentrics and view depth.
+- :func:`interpolate` — vertex or face-varying attributes at the pixels.
+- :func:`texture` — bilinear or trilinear (mip-mapped) texture lookup.
+- :func:`antialias` — analytic blending across silhouette edges, which makes images
+  differentiable w.r.t. the positions of silhouette vertices.
+
+How :func:`rasterize` works (no Python loop over faces or pixels):
+
+1. Every face gets three homogeneous edge functions in pixel space,
+   ``D_i(p) = (h_j × h_k) · (x, y, 1)`` with ``h = (X, Y, w)`` the vertex in homogeneous
+   pixel coordinates (X/w the column, Y/w the row) and (x, y) a pixel center. ``D_i / det``
+   (``det = h_0 · (h_1 × h_2)``) are the screen-space barycentrics divided by the view
+   depth (Olano & Greer, homogeneous rasterization), so a pixel is covered iff all
+   ``sign(det)·D_i ≥ 0``, and ``ΣD_i / det`` is its inverse view depth. No clipping is
+   needed: points behind the eye get a negative depth and the near plane is a depth test.
+   A shared edge gives bit-for-bit opposite ``D`` in its two faces, so meshes are watertight.
+2. Faces are binned by their pixel bounding boxes into blocks of a few sizes per axis
+   (1, 2, 3, 4, 6, 8, 12, 16 pixels; bigger boxes are split into several blocks). Each
+   block size is one batched, separable evaluation of the edge functions on a
+   (faces × block pixels) grid, in chunks bounded by ``chunk_elements``.
+3. The z-buffer is one ``scatter_reduce(amax)`` of int64 keys
+   ``inverse_depth_bits << 32 | (2³² − 1 − face)``: positive float32 bit patterns order
+   like the floats, and ties go to the lower face index.
+4. For the winning face of each covered pixel the barycentrics are recomputed with
+   autograd on (in pixel-centered coordinates, accurate in float32), so gradients reach
+   the vertex positions at interior pixels; silhouettes get theirs from :func:`antialias`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from textmesh4d.errors import RenderError
+
+_LOW32 = 0xFFFFFFFF
+
+
+@dataclass
+class Fragments:
+    """What :func:`rasterize` found: the visible face at every pixel, stored compactly.
+
+    Only covered pixels are stored (N of them); the dense views (``face_id``, ``bary``,
+    ``depth``) scatter them into (B,H,W,...) images.
+    """
+
+    pixel: Tensor
+    """(N,) long flat index ``b·H·W + r·W + c`` of each covered pixel."""
+    face: Tensor
+    """(N,) long index of the visible face (into ``faces``) at each covered pixel."""
+    bary: Tensor
+    """(N,3) perspective-correct barycentrics; differentiable w.r.t. the clip positions."""
+    bary_dc: Tensor | None
+    """(N,3) derivative of ``bary`` per pixel step to the right (for mip-mapping), if asked for."""
+    bary_dr: Tensor | None
+    """(N,3) derivative of ``bary`` per pixel step down, if asked for."""
+    view_depth: Tensor
+    """(N,) view depth (clip w) of the surface point at each covered pixel."""
+    batch: int
+    """Number of views B."""
+    resolution: tuple[int, int]
+    """Image size (H, W)."""
+    backend_data: Tensor | None = None
+    """A backend's own dense rasterization output when another backend made the fragments."""
+
+    @property
+    def view(self) -> Tensor:
+        """(N,) long view index of each covered pixel."""
+        h, w = self.resolution
+        return torch.div(self.pixel, h * w, rounding_mode="floor")
+
+    def scatter(self, values: Tensor, fill: float = 0.0) -> Tensor:
+        """Dense (B,H,W,C) image of per-fragment ``values`` (N,C), ``fill`` elsewhere."""
+        h, w = self.resolution
+        out = values.new_full((self.batch * h * w, values.shape[-1]), fill)
+        out = out.index_put((self.pixel,), values)
+        return out.reshape(self.batch, h, w, values.shape[-1])
+
+    @property
+    def face_id(self) -> Tensor:
+        """(B,H,W) long visible face per pixel, −1 where nothing is drawn."""
+        h, w = self.resolution
+        out = torch.full((self.batch * h * w,), -1, dtype=torch.long, device=self.pixel.device)
+        out[self.pixel] = self.face
+        return out.reshape(self.batch, h, w)
+
+    @property
+    def mask(self) -> Tensor:
+        """(B,H,W,1) float coverage without antialiasing (1 where a face is drawn)."""
+        return self.scatter(torch.ones_like(self.view_depth)[:, None])
+
+    @property
+    def depth(self) -> Tensor:
+        """(B,H,W,1) view depth, 0 in the background."""
+        return self.scatter(self.view_depth[:, None])
+
+
+def _homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
+    """(B,V,3) homogeneous pixel coordinates (X, Y, w): X/w is the column, Y/w the row."""
+    h, w = resolution
+    x, y, cw = pos[..., 0], pos[..., 1], pos[..., 3]
+    return torch.stack([(x + cw) * (w / 2.0), (cw - y) * (h / 2.0), cw], -1)
+
+
+def _edge_values(hv: Tensor, pc: Tensor, pr: Tensor) -> Tensor:
+    """Homogeneous edge functions D (…,3) of triangles hv (…,3,3) at pixel points (pc, pr) (…).
+
+    Computed in coordinates shifted to the pixel (X − pc·w, Y − pr·w), which keeps the
+    products small (accurate in float32), and as ``X'_j·Y'_k − Y'_j·X'_k``, which is exactly
+    negated when an edge is walked the other way (watertight shared edges).
+    """
+    cw = hv[..., 2]
+    x0, x1, x2 = (hv[..., 0] - pc[..., None] * cw).unbind(-1)
+    y0, y1, y2 = (hv[..., 1] - pr[..., None] * cw).unbind(-1)
+    return torch.stack([x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1], -1)
+
+
+def _cross2(a: Tensor, b: Tensor) -> Tensor:
+    """2D cross product ``a_x·b_y − a_y·b_x`` (…,) of a, b (…,2)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _block_sizes(max_block: int) -> list[int]:
+    """Block side lengths: powers of two and 1.5× them, up to ``max_block`` (little wasted work)."""
+    sizes = {1, max_block}
+    k = 2
+    while k <= max_block:
+        sizes.update({k, k * 3 // 2} if k * 3 // 2 <= max_block else {k})
+        k *= 2
+    return sorted(sizes)
+
+
+def _bin_faces(
+    comps: Tensor, resolution: tuple[int, int], near: float, far: float
+) -> tuple[Tensor, Tensor]:
+    """Inclusive pixel bounding boxes (G',4) as (c0, r0, c1, r1) and indices (G',) of the faces
+    that may cover a pixel center.
+
+    comps: (9,G) rows X0, X1, X2, Y0, Y1, Y2, w0, w1, w2 of the faces' homogeneous pixel
+    coordinates (contiguous rows: every step is a flat elementwise op). A face with all
+    vertices in front of the eye gets its projected box; one that straddles the eye plane but
+    reaches past the near plane covers the whole screen (its pixels are still clipped
+    exactly); faces entirely nearer than ``near`` or farther than ``far`` are dropped.
+    """
+    h, w = resolution
+    xs, ys, ws = comps[0:3], comps[3:6], comps[6:9]
+    w_min = torch.minimum(torch.minimum(ws[0], ws[1]), ws[2])
+    w_max = torch.maximum(torch.maximum(ws[0], ws[1]), ws[2])
+    in_front = w_min > 0
+    safe_w = torch.where(in_front, ws, torch.ones_like(ws))
+    px, py = xs / safe_w, ys / safe_w
+    limit = float(max(w, h) + 1)
+    lo_x = torch.minimum(torch.minimum(px[0], px[1]), px[2])
+    hi_x = torch.maximum(torch.maximum(px[0], px[1]), px[2])
+    lo_y = torch.minimum(torch.minimum(py[0], py[1]), py[2])
+    hi_y = torch.maximum(torch.maximum(py[0], py[1]), py[2])
+    lo_x, lo_y = (torch.where(in_front, v, torch.zeros_like(v)) for v in (lo_x, lo_y))
+    hi_x, hi_y = (torch.where(in_front, v, torch.full_like(v, limit)) for v in (hi_x, hi_y))
+    # pixel (r, c) has its center at (c + ½, r + ½)
+    c0 = torch.ceil(lo_x.nan_to_num(0.0).clamp(-1.0, limit) - 0.5).clamp_min(0)
+    r0 = torch.ceil(lo_y.nan_to_num(0.0).clamp(-1.0, limit) - 0.5).clamp_min(0)
+    c1 = torch.floor(hi_x.nan_to_num(limit).clamp(-1.0, limit) - 0.5).clamp_max(w - 1)
+    r1 = torch.floor(hi_y.nan_to_num(limit).clamp(-1.0, limit) - 0.5).clamp_max(h - 1)
+    drawable = (w_max >= near) & (w_min <= far) & (c1 >= c0) & (r1 >= r0)
+    idx = drawable.nonzero().squeeze(1)
+    box = torch.stack([c0, r0, c1, r1], -1).index_select(0, idx).long()
+    return box, idx
+
+
+def _expand_blocks(box: Tensor, max_block: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Cover boxes (G,4) with blocks: per block its box (owner), anchor (c, r) and size (sx, sy)."""
+    sizes = torch.tensor(_block_sizes(max_block), device=box.device)
+    bw = box[:, 2] - box[:, 0] + 1
+    bh = box[:, 3] - box[:, 1] + 1
+    sx = sizes[torch.bucketize(bw.clamp_max(max_block), sizes)]
+    sy = sizes[torch.bucketize(bh.clamp_max(max_block), sizes)]
+    nx = (bw + sx - 1) // sx
+    ny = (bh + sy - 1) // sy
+    counts = nx * ny
+    owner = torch.repeat_interleave(torch.arange(len(box), device=box.device), counts)
+    start = torch.cumsum(counts, 0) - counts
+    per_box = torch.stack([start, nx, sx, sy, box[:, 0], box[:, 1]], -1).index_select(0, owner)
+    start_o, nx_o, sx_o, sy_o, c0_o, r0_o = per_box.unbind(-1)
+    local = torch.arange(len(owner), device=box.device) - start_o
+    by = torch.div(local, nx_o, rounding_mode="floor")
+    bx = local - by * nx_o
+    anchor = torch.stack([c0_o + bx * sx_o, r0_o + by * sy_o], -1)
+    return owner, anchor, torch.stack([sx_o, sy_o], -1)
+
+
+@torch.no_grad()
+def _zbuffer(
+    hv: Tensor,
+    batch: int,
+    n_faces: int,
+    resolution: tuple[int, int],
+    near: float,
+    far: float,
+    max_block: int,
+    chunk_elements: int,
+) -> Tensor:
+    """(B·H·W,) int64 keys ``inverse_depth_bits << 32 | (2³² − 1 − face)``, max-reduced (empty: −1).
+
+    hv: (B·F,3,3) homogeneous pixel coordinates of the faces of all views (no autograd).
+    Edge functions are linear here, ``D_i = E_i0·x + E_i1·y + E_i2`` with ``E_i = h_j × h_k``
+    in coordinates centered on the image (small products), evaluated separably per block
+    (a column part plus a row part). A shared edge has exactly negated E and so exactly
+    negated D in its two faces: no pixel falls through the crack.
+    """
+    h, w = resolution
+    device, dtype = hv.device, hv.dtype
+    keys = torch.full((batch * h * w,), -1, dtype=torch.long, device=device)
+    comps = hv.permute(2, 1, 0).reshape(9, -1).contiguous()  # rows X0..X2, Y0..Y2, w0..w2
+    box, face_idx = _bin_faces(comps, resolution, near, far)
+    comps = comps.index_select(1, face_idx)
+    # edge coefficients E_i = h_j × h_k (image-centered coordinates) as (9,G') rows
+    cw = comps[6:9]
+    cx = comps[0:3] - (w / 2.0) * cw
+    cy = comps[3:6] - (h / 2.0) * cw
+    j, k = (1, 2, 0), (2, 0, 1)
+    e_x = torch.stack(
+        [cy[j[i]] * cw[k[i]] - cw[j[i]] * cy[k[i]] for i in range(3)]
+    )  # (3,G'): coefficient of x
+    e_y = torch.stack([cw[j[i]] * cx[k[i]] - cx[j[i]] * cw[k[i]] for i in range(3)])  # of y
+    e_1 = torch.stack([cx[j[i]] * cy[k[i]] - cy[j[i]] * cx[k[i]] for i in range(3)])  # constant
+    det = cx[0] * e_x[0] + cy[0] * e_y[0] + cw[0] * e_1[0]
+    finite = torch.isfinite(e_x).all(0) & torch.isfinite(e_y).all(0) & torch.isfinite(e_1).all(0)
+    keep = ((det != 0) & finite).nonzero().squeeze(1)
+    if len(keep) == 0:
+        return keys
+    box, face_idx, det = (
+        box.index_select(0, keep),
+        face_idx.index_select(0, keep),
+        det.index_select(0, keep),
+    )
+    sign = torch.sign(det)  # inside: all sign·D ≥ 0
+    e = (
+        torch.stack([e_x, e_y, e_1], -1).index_select(1, keep).permute(1, 0, 2)
+        * sign[:, None, None]
+    )
+    inv_plane = e.sum(1) / det.abs()[:, None]  # 1/view depth = ΣD/det, linear in (x, y)
+    view_of = torch.div(face_idx, n_faces, rounding_mode="floor")
+    owner, anchor, size = _expand_blocks(box, max_block)
+    # per block: the edge coefficients, the inverse-depth plane at the anchor pixel and its
+    # steps, and (pixel index of the anchor << 32 | 2³² − 1 − face) for the keys
+    e_blk = e.reshape(-1, 9).index_select(0, owner)
+    x0 = (anchor[:, 0] + 0.5 - w / 2.0).to(dtype)
+    y0 = (anchor[:, 1] + 0.5 - h / 2.0).to(dtype)
+    inv_o = inv_plane.index_select(0, owner)
+    inv_blk = torch.stack(
+        [inv_o[:, 0] * x0 + inv_o[:, 1] * y0 + inv_o[:, 2], inv_o[:, 0], inv_o[:, 1]], -1
+    )
+    low = torch.iinfo(torch.int32).max * 2 + 1  # 2³² − 1
+    anchor_pix = view_of.index_select(0, owner) * (h * w) + anchor[:, 1] * w + anchor[:, 0]
+    tag_blk = (anchor_pix << 32) | (low - (face_idx % n_faces).index_select(0, owner))
+    end_blk = box.index_select(0, owner)[:, 2:] - anchor  # last column/row offset inside the box
+    n_sizes = max_block + 1
+    size_code = size[:, 0] * n_sizes + size[:, 1]
+    inv_lo, inv_hi = 1.0 / far, 1.0 / near
+    for code in torch.unique(size_code).tolist():
+        sx, sy = code // n_sizes, code % n_sizes
+        sel = (size_code == code).nonzero().squeeze(1)
+        dx = torch.arange(sx, device=device)
+        dy = torch.arange(sy, device=device)
+        step = max(1, chunk_elements // (sx * sy))
+        for s in range(0, len(sel), step):
+            blk = sel[s : s + step]
+            eb = e_blk.index_select(0, blk).reshape(-1, 3, 3)  # (P, edge, coefficient)
+            x = x0.index_select(0, blk)[:, None] + dx.to(dtype)  # (P,Sx)
+            y = y0.index_select(0, blk)[:, None] + dy.to(dtype)  # (P,Sy)
+            col_part = eb[:, :, 0:1] * x[:, None, :]  # (P,3,Sx)
+            row_part = eb[:, :, 1:2] * y[:, None, :] + eb[:, :, 2:3]  # (P,3,Sy)
+            # pixels past the box end fail edge 0
+            end = end_blk.index_select(0, blk)
+            col_part[:, 0].masked_fill_(dx > end[:, 0:1], -math.inf)
+            row_part[:, 0].masked_fill_(dy > end[:, 1:2], -math.inf)
+            inside = (row_part[:, 0, :, None] + col_part[:, 0, None, :]) >= 0
+            inside &= (row_part[:, 1, :, None] + col_part[:, 1, None, :]) >= 0
+            inside &= (row_part[:, 2, :, None] + col_part[:, 2, None, :]) >= 0
+            hit = inside.reshape(-1).nonzero().squeeze(1)
+            if len(hit) == 0:
+                continue
+            k = blk.index_select(0, torch.div(hit, sx * sy, rounding_mode="floor"))
+            rem = hit % (sx * sy)
+            iy = torch.div(rem, sx, rounding_mode="floor")
+            ix = rem - iy * sx
+            plane = inv_blk.index_select(0, k)
+            inv = plane[:, 0] + plane[:, 1] * ix.to(dtype) + plane[:, 2] * iy.to(dtype)
+            tag = tag_blk.index_select(0, k)
+            pix = (tag >> 32) + iy * w + ix
+            key = (inv.float().view(torch.int32).long() << 32) | (tag & _LOW32)
+            key = torch.where((inv >= inv_lo) & (inv <= inv_hi), key, -1)
+            keys.scatter_reduce_(0, pix, key, reduce="amax", include_self=True)
+    return keys
+
+
+def rasterize(
+    pos: Tensor,
+    faces: Tensor,
+    resolution: tuple[int, int],
+    *,
+    near: float = 0.01,
+    far: float = 100.0,
+    derivatives: bool = False,
+    max_block: int = 16,
+    chunk_elements: int = 1 << 22,
+) -> Fragments:
+    """Rasterize triangles given in clip space, for B views at once.
+
+    pos: (B,V,4) float clip-space vertices (OpenGL: x right, y up, w = view depth), or
+    (V,4) for one view. faces: (F,3) long. resolution: (H, W); image row 0 is the top
+    (NDC y = +1). Pixels whose surface point has view depth outside [near, far] are not
+    drawn; faces entirely behind the eye, degenerate faces and faces that cover no pixel
+    center are dropped. Both windings are drawn (no back-face culling).
+
+    ``derivatives`` also computes the screen-space derivatives of the barycentrics (for
+    mip-mapped texturing). ``max_block`` (pixels per side) and ``chunk_elements`` bound the
+    work arrays; they change speed and memory, never the result.
+    """
+    if pos.ndim == 2:
+        pos = pos[None]
+    if pos.ndim != 3 or pos.shape[-1] != 4:
+        raise RenderError(f"clip positions must be (B,V,4), got {tuple(pos.shape)}")
+    if faces.ndim != 2 or faces.shape[-1] != 3 or faces.dtype not in (torch.int32, torch.int64):
+        raise RenderError(f"faces must be (F,3) integer, got {tuple(faces.shape)} {faces.dtype}")
+    faces = faces.long().to(pos.device)
+    b, n_verts = pos.shape[:2]
+    n_faces = faces.shape[0]
+    if n_faces and (int(faces.min()) < 0 or int(faces.max()) >= n_verts):
+        raise RenderError(
+            f"face indices must lie in [0, {n_verts}), got [{int(faces.min())}, {int(faces.max())}]"
+        )
+    h, w = int(resolution[0]), int(resolution[1])
+    if h <= 0 or w <= 0:
+        raise RenderError(f"resolution must be positive, got {resolution}")
+    if not 1 <= max_block <= 256:
+        raise RenderError(f"max_block must be in [1, 256], got {max_block}")
+    hv_verts = _homogeneous_pixels(pos, (h, w)).reshape(-1, 3)  # (B·V,3), autograd on
+    with torch.no_grad():
+        hv_faces = (
+            hv_verts.reshape(b, n_verts, 3).index_select(1, faces.reshape(-1)).reshape(-1, 3, 3)
+        )
+    keys = _zbuffer(hv_faces, b, n_faces, (h, w), near, far, max_block, chunk_elements)
+    del hv_faces
+    pixel = (keys >= 0).nonzero().squeeze(1)
+    face = _LOW32 - (keys.index_select(0, pixel) & _LOW32)
+    view = torch.div(pixel, h * w, rounding_mode="floor")
+    rem = pixel - view * (h * w)
+    row = torch.div(rem, w, rounding_mode="floor")
+    col = rem - row * w
+    # differentiable recomputation for the winning face only
+    corners = faces.index_select(0, face) + (view * n_verts)[:, None]
+    hg = hv_verts.index_select(0, corners.reshape(-1)).reshape(-1, 3, 3)  # (N,3,3)
+    pc, pr = col.to(pos.dtype) + 0.5, row.to(pos.dtype) + 0.5
+    d = _edge_values(hg, pc, pr)  # (N,3)
+    dsum = d.sum(-1, keepdim=True)
+    bary = d / dsum
+    view_depth = (bary * hg[..., 2]).sum(-1)
+    bary_dc = bary_dr = None
+    if derivatives:
+        # screen derivatives: dD_i/dc = w_k·Y'_j − w_j·Y'_k, dD_i/dr = w_j·X'_k − w_k·X'_j
+        with torch.no_grad():
+            hd = hg.detach()
+            cw = hd[..., 2]
+            xs = hd[..., 0] - pc[:, None] * cw
+            ys = hd[..., 1] - pr[:, None] * cw
+            j, k = [1, 2, 0], [2, 0, 1]
+            d_dc = cw[:, k] * ys[:, j] - cw[:, j] * ys[:, k]
+            d_dr = cw[:, j] * xs[:, k] - cw[:, k] * xs[:, j]
+            bd, sd = bary.detach(), dsum.detach()
+            bary_dc = (d_dc - bd * d_dc.sum(-1, keepdim=True)) / sd
+            bary_dr = (d_dr - bd * d_dr.sum(-1, keepdim=True)) / sd
+    return Fragments(pixel, face, bary, bary_dc, bary_dr, view_depth, b, (h, w))
+
+
+def _per_view(attr: Tensor, batch: int, what: str) -> Tensor:
+    if attr.ndim == 2:
+        return attr[None]
+    if attr.ndim != 3 or attr.shape[0] not in (1, batch):
+        raise RenderError(
+            f"{what} must be (N,C) or (B,N,C) with B={batch}, got {tuple(attr.shape)}"
+        )
+    return attr
+
+
+def interpolate_fragments(
+    attr: Tensor, frags: Fragments, faces: Tensor, *, derivatives: bool = False
+) -> Tensor | tuple[Tensor, Tensor, Tensor]:
+    """Per-fragment (N,C) values of attributes attr (V,C) or (B,V,C) indexed by faces (F,3).
+
+    ``faces`` may be the mesh faces (vertex attributes) or per-corner indices into
+    face-varying attributes (e.g. ``uv_faces``). With ``derivatives`` also returns the
+    (N,C) screen-space derivatives per pixel step right and down (not differentiable).
+    """
+    attr = _per_view(attr, frags.batch, "attribute")
+    faces = faces.long().to(attr.device)
+    corner = faces.index_select(0, frags.face)  # (N,3)
+    view = frags.view if attr.shape[0] > 1 else torch.zeros_like(frags.face)
+    n_attr = attr.shape[1]
+    flat_index = (corner + (view * n_attr)[:, None]).reshape(-1)
+    n_ch = attr.shape[-1]
+    a = attr.reshape(-1, n_ch).index_select(0, flat_index).reshape(-1, 3, n_ch)  # (N,3,C)
+    value = torch.bmm(frags.bary.to(a.dtype)[:, None, :], a).squeeze(1)
+    if not derivatives:
+        return value
+    if frags.bary_dc is None or frags.bary_dr is None:
+        raise RenderError(
+            "these fragments carry no screen derivatives: rasterize(..., derivatives=True)"
+        )
+    a = a.detach()
+    ddc = torch.bmm(frags.bary_dc.to(a.dtype)[:, None, :], a).squeeze(1)
+    ddr = torch.bmm(frags.bary_dr.to(a.dtype)[:, None, :], a).squeeze(1)
+    return value, ddc, ddr
+
+
+def interpolate(attr: Tensor, frags: Fragments, faces: Tensor, *, fill: float = 0.0) -> Tensor:
+    """Dense (B,H,W,C) image of attributes attr (V,C) or (B,V,C) over faces (F,3); ``fill`` in the background.
+
+    Differentiable w.r.t. ``attr`` and, through the barycentrics, the clip positions.
+    """
+    return frags.scatter(interpolate_fragments(attr, frags, faces), fill)
+
+
+def _mip_pyramid(tex: Tensor, levels: int) -> list[Tensor]:
+    """Box-filtered levels of tex (B,C,H,W): level k is 2^k times smaller (odd sizes round up)."""
+    out = [tex]
+    for _ in range(levels):
+        t = out[-1]
+        if t.shape[-1] == 1 and t.shape[-2] == 1:
+            break
+        out.append(F.avg_pool2d(t, kernel_size=2, stride=2, ceil_mode=True))
+    return out
+
+
+def texture(
+    tex: Tensor,
+    uv: Tensor,
+    view: Tensor | None = None,
+    *,
+    uv_dc: Tensor | None = None,
+    uv_dr: Tensor | None = None,
+    wrap: str = "repeat",
+    max_mip_level: int = 16,
+) -> Tensor:
+    """Sample texture tex (Ht,Wt,C) or (B,Ht,Wt,C) at texture coordinates uv (N,2).
+
+    ``uv = (0, 0)`` is the bottom-left corner of the image and texture row 0 its top (glTF,
+    OBJ): a coordinate samples row ``(1 − v)·Ht``. ``view`` (N,) long picks the texture of
+    each sample when tex is batched. Bilinear without ``uv_dc``/``uv_dr``; with the
+    screen-space derivatives (N,2) per pixel step right and down, trilinear over a box-filter
+    mip pyramid (level from the larger footprint axis, at most ``max_mip_level``), against
+    aliasing when a texture is minified. ``wrap``: ``"repeat"`` or ``"clamp"``.
+    Differentiable w.r.t. ``tex`` and ``uv``.
+    """
+    if tex.ndim == 3:
+        tex = tex[None]
+    if tex.ndim != 4:
+        raise RenderError(f"texture must be (Ht,Wt,C) or (B,Ht,Wt,C), got {tuple(tex.shape)}")
+    if wrap not in ("repeat", "clamp"):
+        raise RenderError(f"unknown texture wrap mode {wrap!r} (repeat or clamp)")
+    n = uv.shape[0]
+    if view is None or tex.shape[0] == 1:
+        view = torch.zeros(n, dtype=torch.long, device=uv.device)
+    bt, ht, wt, c = tex.shape
+    use_mip = uv_dc is not None and uv_dr is not None and max_mip_level > 0 and max(ht, wt) > 1
+    n_levels = min(max_mip_level, math.ceil(math.log2(max(ht, wt)))) if use_mip else 0
+    levels = _mip_pyramid(tex.permute(0, 3, 1, 2), n_levels)
+    sizes = torch.tensor([[lv.shape[-2], lv.shape[-1]] for lv in levels], device=uv.device)
+    flat = torch.cat([lv.permute(0, 2, 3, 1).reshape(-1, c) for lv in levels])
+    offsets = torch.tensor([0] + [lv[0, 0].numel() * bt for lv in levels], device=uv.device).cumsum(
+        0
+    )[:-1]
+
+    def bilinear(level: Tensor) -> Tensor:
+        lh, lw = sizes[level, 0], sizes[level, 1]
+        x = uv[:, 0] * lw.to(uv.dtype) - 0.5
+        y = (1.0 - uv[:, 1]) * lh.to(uv.dtype) - 0.5
+        x0, y0 = torch.floor(x.detach()), torch.floor(y.detach())
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        x0, y0 = x0.long(), y0.long()
+
+        def fetch(xi: Tensor, yi: Tensor) -> Tensor:
+            if wrap == "repeat":
+                xi, yi = torch.remainder(xi, lw), torch.remainder(yi, lh)
+            else:
+                xi = torch.minimum(xi.clamp_min(0), lw - 1)
+                yi = torch.minimum(yi.clamp_min(0), lh - 1)
+            return flat[offsets[level] + (view * lh + yi) * lw + xi]
+
+        top = fetch(x0, y0) * (1 - fx) + fetch(x0 + 1, y0) * fx
+        bottom = fetch(x0, y0 + 1) * (1 - fx) + fetch(x0 + 1, y0 + 1) * fx
+        return top * (1 - fy) + bottom * fy
+
+    if not use_mip or len(levels) == 1:
+        return bilinear(torch.zeros(n, dtype=torch.long, device=uv.device))
+    scale = torch.tensor([wt, ht], dtype=uv.dtype, device=uv.device)
+    footprint = torch.maximum(
+        (uv_dc.detach() * scale).norm(dim=-1), (uv_dr.detach() * scale).norm(dim=-1)
+    )
+    lod = torch.log2(footprint.clamp_min(1e-12)).clamp(0, len(levels) - 1)
+    lo = torch.floor(lod).long().clamp_max(len(levels) - 2)
+    frac = (lod - lo.to(lod.dtype))[:, None]
+    return bilinear(lo) * (1 - frac) + bilinear(lo + 1) * frac
+
+
+def edge_topology(faces: Tensor) -> Tensor:
+    """(F,3) long: the face across edge i of each face (edge i is opposite corner i), −1 on boundaries.
+
+    Non-manifold edges pair up their faces two by two in sorted order.
+    """
+    faces = faces.long()
+    n_faces = faces.shape[0]
+    if n_faces == 0:
+        return faces.new_zeros((0, 3))
+    a = faces[:, [1, 2, 0]].reshape(-1)
+    b = faces[:, [2, 0, 1]].reshape(-1)
+    n_v = int(faces.max()) + 1
+    key = torch.minimum(a, b) * n_v + torch.maximum(a, b)
+    order = torch.argsort(key, stable=True)
+    k = key[order]
+    first = torch.ones_like(k, dtype=torch.bool)
+    first[1:] = k[1:] != k[:-1]
+    pos = torch.arange(len(k), device=k.device)
+    group_start = torch.cummax(torch.where(first, pos, torch.zeros_like(pos)), 0).values
+    rank = pos - group_start
+    partner = torch.where(rank % 2 == 0, pos + 1, pos - 1).clamp(0, len(k) - 1)
+    paired = k[partner] == k
+    paired &= partner != pos
+    opposite = torch.full_like(key, -1)
+    opposite[order] = torch.where(paired, torch.div(order[partner], 3, rounding_mode="floor"), -1)
+    return opposite.reshape(n_faces, 3)
+
+
+def antialias(
+    color: Tensor,
+    frags: Fragments,
+    pos: Tensor,
+    faces: Tensor,
+    *,
+    topology: Tensor | None = None,
+    max_walk: int = 32,
+) -> Tensor:
+    """Blend color (B,H,W,C) across silhouette edges with analytic coverage.
+
+    For each pair of horizontally or vertically adjacent pixels that show different faces,
+    the segment between the two pixel centers is followed from the nearer pixel's face
+    across shared edges (at most ``max_walk`` faces, for thin faces seen at grazing angles)
+    until it leaves the surface through a silhouette edge: a boundary edge, or one whose
+    neighbor faces the other way. Where that edge runs closer to perpendicular to the pair
+    than along it (so every edge is counted once), its crossing point t ∈ [0, 1] gives the
+    coverage: the far pixel gets (t − ½) of the near color when t > ½, else the near pixel
+    gets (½ − t) of the far color. t depends on the edge's projected vertices, so the result
+    is differentiable w.r.t. pos (B,V,4) (clip space) as well as color.
+    ``topology`` (F,3) from :func:`edge_topology` may be passed to reuse it across calls.
+    """
+    b, h, w, c = color.shape
+    if (b, h, w) != (frags.batch, *frags.resolution):
+        raise RenderError(
+            f"color {tuple(color.shape)} does not match the fragments {frags.batch, *frags.resolution}"
+        )
+    if pos.ndim == 2:
+        pos = pos[None]
+    faces = faces.long().to(color.device)
+    if topology is None:
+        topology = edge_topology(faces)
+    n_faces = faces.shape[0]
+    face_id = frags.face_id.reshape(-1)
+    depth = torch.full((b * h * w,), math.inf, dtype=frags.view_depth.dtype, device=color.device)
+    depth[frags.pixel] = frags.view_depth.detach()
+    flat = color.reshape(-1, c)
+
+    # projected vertices in pixel units (differentiable), winding and validity per face
+    n_verts = pos.shape[1]
+    hv_all = _homogeneous_pixels(pos.expand(b, -1, -1), (h, w))  # (B,V,3)
+    cw = hv_all[..., 2]
+    proj = (hv_all[..., :2] / torch.where(cw > 0, cw, torch.ones_like(cw))[..., None]).reshape(
+        -1, 2
+    )
+    proj_fixed = proj.detach()
+    with torch.no_grad():
+        pv = (
+            proj_fixed.reshape(b, n_verts, 2)
+            .index_select(1, faces.reshape(-1))
+            .reshape(b, -1, 3, 2)
+        )
+        d1, d2 = pv[..., 1, :] - pv[..., 0, :], pv[..., 2, :] - pv[..., 0, :]
+        orient = torch.sign(_cross2(d1, d2)).reshape(-1)  # (B·F,)
+        front = (
+            (cw.detach().index_select(1, faces.reshape(-1)).reshape(b, -1, 3) > 0)
+            .all(-1)
+            .reshape(-1)
+        )
+    edge_ends = faces[:, [1, 2, 0, 2, 0, 1]]  # (F,6): edge i runs from corner i+1 to corner i+2
+
+    def edge_values(view: Tensor, face: Tensor, p0: Tensor, p1: Tensor) -> tuple[Tensor, Tensor]:
+        """Edge functions (P,3) of faces (P,) at the segment ends p0, p1 (P,2), inside positive."""
+        ends = edge_ends.index_select(0, face) + (view * n_verts)[:, None]
+        xy = proj_fixed.index_select(0, ends.reshape(-1)).reshape(-1, 2, 3, 2)
+        va, vb = xy[:, 0], xy[:, 1]
+        d = vb - va
+        s = orient.index_select(0, view * n_faces + face)[:, None]
+
+        def at(p: Tensor) -> Tensor:
+            q = p[:, None, :] - va
+            return s * (d[..., 0] * q[..., 1] - d[..., 1] * q[..., 0])
+
+        return at(p0), at(p1)
+
+    def center(p: Tensor) -> Tensor:
+        rem = p % (h * w)
+        row = torch.div(rem, w, rounding_mode="floor")
+        return torch.stack([rem - row * w, row], -1).to(proj.dtype) + 0.5
+
+    def take(x: Tensor, index: Tensor) -> Tensor:
+        return x.index_select(0, index)
+
+    fid = face_id.reshape(b, h, w)
+    topo_flat = topology.reshape(-1)
+    deltas, targets = [], []
+    for axis in range(2):
+        # pixel pairs (p_a, p_b = p_a + step) that show different faces
+        if axis == 0:
+            differ = torch.nn.functional.pad(fid[:, :, :-1] != fid[:, :, 1:], (0, 1))
+            step = 1
+        else:
+            differ = torch.nn.functional.pad(fid[:, :-1, :] != fid[:, 1:, :], (0, 0, 0, 1))
+            step = w
+        p_a = differ.reshape(-1).nonzero().squeeze(1)
+        p_b = p_a + step
+        f_a, f_b = take(face_id, p_a), take(face_id, p_b)
+        # neighbors across a shared edge with the same winding: an interior edge, no silhouette
+        view_ab = torch.div(p_a, h * w, rounding_mode="floor") * n_faces
+        fa0, fb0 = f_a.clamp_min(0), f_b.clamp_min(0)
+        adjacent = (take(topology, fa0) == f_b[:, None]).any(-1)
+        same = take(orient, view_ab + fa0) == take(orient, view_ab + fb0)
+        pairs = (~((f_a >= 0) & (f_b >= 0) & adjacent & same)).nonzero().squeeze(1)
+        p_a, p_b = take(p_a, pairs), take(p_b, pairs)
+        a_near = take(depth, p_a) <= take(depth, p_b)
+        p_in = torch.where(a_near, p_a, p_b)
+        p_out = torch.where(a_near, p_b, p_a)
+        view = torch.div(p_in, h * w, rounding_mode="floor")
+        c_in, c_out = center(p_in), center(p_out)
+        f_out = take(face_id, p_out)
+        # walk across shared edges until the segment leaves the surface (no autograd);
+        # each step works on the pairs still walking only
+        hit_face = take(face_id, p_in)
+        hit_edge = torch.zeros_like(hit_face)
+        found = torch.zeros(len(p_in), dtype=torch.bool, device=color.device)
+        walking = take(front, view * n_faces + hit_face).nonzero().squeeze(1)
+        cur = take(hit_face, walking)
+        for _ in range(max_walk):
+            if len(walking) == 0:
+                break
+            w_view = take(view, walking)
+            e0, e1 = edge_values(w_view, cur, take(c_in, walking), take(c_out, walking))
+            leaving = e1 < e0
+            t_x = torch.where(
+                leaving,
+                e0 / (e0 - e1).where(leaving, torch.ones_like(e1)),
+                torch.full_like(e0, math.inf),
+            )
+            t_exit, edge = t_x.min(-1)
+            exits = t_exit <= 1.0  # else the segment ends on this face
+            nb = take(topo_flat, cur * 3 + edge)
+            g_nb = w_view * n_faces + nb.clamp_min(0)
+            same_side = (
+                (nb >= 0)
+                & (take(orient, g_nb) == take(orient, w_view * n_faces + cur))
+                & take(front, g_nb)
+            )
+            stop = (exits & ~same_side).nonzero().squeeze(1)
+            hit = take(walking, stop)
+            found[hit] = True
+            hit_face[hit] = take(cur, stop)
+            hit_edge[hit] = take(edge, stop)
+            go_on = (exits & same_side & (nb != take(f_out, walking))).nonzero().squeeze(1)
+            walking, cur = take(walking, go_on), take(nb, go_on)
+        idx = found.nonzero().squeeze(1)
+        if len(idx) == 0:
+            continue
+        v_i, f_i, k_i = take(view, idx), take(hit_face, idx), take(hit_edge, idx)
+        ends = (
+            edge_ends.index_select(0, f_i).gather(1, torch.stack([k_i, k_i + 3], -1))
+            + (v_i * n_verts)[:, None]
+        )
+        va, vb = take(proj, ends[:, 0]), take(proj, ends[:, 1])  # (P,2) differentiable
+        d = vb - va
+        # horizontal pairs take steep edges, vertical pairs flat ones: each edge counted once
+        steep = d[:, 1].detach().abs() >= d[:, 0].detach().abs()
+        keep = (steep if axis == 0 else ~steep).nonzero().squeeze(1)
+        if len(keep) == 0:
+            continue
+        idx, va, vb, d = take(idx, keep), take(va, keep), take(vb, keep), take(d, keep)
+
+        e_i = _cross2(d, take(c_in, idx) - va)
+        e_o = _cross2(d, take(c_out, idx) - va)
+        t = (e_i / (e_i - e_o)).clamp(0.0, 1.0)[:, None]
+        q_in, q_out = take(p_in, idx), take(p_out, idx)
+        col_in, col_out = take(flat, q_in), take(flat, q_out)
+        far_side = t > 0.5
+        # far pixel gains (t − ½) of the near color; near pixel gains (½ − t) of the far color
+        deltas.append(
+            torch.where(far_side, (t - 0.5) * (col_in - col_out), (0.5 - t) * (col_out - col_in))
+        )
+        targets.append(torch.where(far_side.squeeze(1), q_out, q_in))
+    if not deltas:
+        return color.clone()
+    out = flat.index_add(0, torch.cat(targets), torch.cat(deltas).to(flat.dtype))
+    return out.reshape(b, h, w, c)

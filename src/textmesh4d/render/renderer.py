@@ -1,0 +1,220 @@
+"""The renderer facade: ``render(vertices, faces, cameras, ...)`` → :class:`RenderOutput`.
+
+Batched over B views; one mesh for all of them, or one per view (the frames of a 4D
+mesh, ``vertices`` (B,V,3)). The pure-PyTorch rasterizer (:mod:`.rasterizer`) runs on any
+device; on CUDA tensors the nvdiffrast backend is used when ``nvdiffrast.torch`` imports.
+Differentiable w.r.t. vertices (interior pixels through the barycentrics, silhouettes
+through :func:`~.rasterizer.antialias`), vertex colors and texture.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from textmesh4d.errors import RenderError
+from textmesh4d.render import nvdiffrast_backend
+from textmesh4d.render import rasterizer as raster
+from textmesh4d.render.camera import Cameras
+from textmesh4d.render.rasterizer import Fragments, interpolate_fragments
+from textmesh4d.render.shading import SHADING_MODES, lambert, normal_color, vertex_normals
+
+NEUTRAL_GRAY = 0.7
+"""Albedo of meshes rendered without vertex colors or texture."""
+
+
+@dataclass
+class RenderOutput:
+    """Images of B views, rows from the top, float in the vertices' dtype."""
+
+    rgb: Tensor
+    """(B,H,W,3) shaded color composited over the background with ``alpha``."""
+    alpha: Tensor
+    """(B,H,W,1) coverage in [0, 1] (fractional at antialiased silhouettes)."""
+    normal: Tensor
+    """(B,H,W,3) world-space unit normals (interpolated vertex normals), 0 in the background."""
+    depth: Tensor
+    """(B,H,W,1) view depth (distance along the viewing axis), 0 in the background."""
+    face_id: Tensor
+    """(B,H,W) long index of the visible face, −1 in the background."""
+
+
+def _per_view(x: Tensor, batch: int, what: str, trailing: int) -> Tensor:
+    """x with a leading view axis of size 1 or ``batch`` (x has ``trailing`` dims per view)."""
+    if x.ndim == trailing:
+        return x[None]
+    if x.ndim != trailing + 1 or x.shape[0] not in (1, batch):
+        raise RenderError(
+            f"{what} must have {trailing} dims, or {trailing + 1} with B={batch} first; got {tuple(x.shape)}"
+        )
+    return x
+
+
+def _background(
+    background: Sequence[float] | Tensor, like: Tensor, batch: int, hw: tuple[int, int]
+) -> Tensor:
+    bg = torch.as_tensor(background, dtype=like.dtype, device=like.device)
+    try:
+        return torch.broadcast_to(bg, (batch, *hw, 3))
+    except RuntimeError:
+        raise RenderError(
+            f"background must broadcast to (B,H,W,3), got {tuple(bg.shape)}"
+        ) from None
+
+
+def render(
+    vertices: Tensor,
+    faces: Tensor,
+    cameras: Cameras,
+    *,
+    vertex_colors: Tensor | None = None,
+    uvs: Tensor | None = None,
+    uv_faces: Tensor | None = None,
+    texture: Tensor | None = None,
+    background: Sequence[float] | Tensor = (1.0, 1.0, 1.0),
+    shading: str = "albedo",
+    light_direction: Tensor | Sequence[float] | None = None,
+    ambient: float = 0.3,
+    antialias: bool = True,
+) -> RenderOutput:
+    """Render a triangle mesh from B cameras.
+
+    vertices: (V,3) one mesh for all views, or (B,V,3) one per view (B = len(cameras)).
+    faces: (F,3) long. vertex_colors: (V,3) or (B,V,3) in [0, 1]. uvs: (T,2) texture
+    coordinates (v = 0 at the image bottom, glTF/OBJ) indexed per corner by uv_faces (F,3),
+    or (V,2) per vertex when uv_faces is None. texture: (Ht,Wt,3) or (B,Ht,Wt,3) in [0, 1],
+    row 0 at the top; sampled trilinearly from a mip pyramid. Without colors or texture the
+    albedo is a neutral gray. background: RGB (3,) or an image broadcastable to (B,H,W,3).
+
+    shading: ``"albedo"`` (unlit), ``"lambert"`` (albedo·(ambient + (1 − ambient)·max(n·l, 0)),
+    two-sided; the light shines from the camera when light_direction is None, else from the
+    world-space direction light_direction (3,) or (B,3), pointing toward the light), or
+    ``"normal"`` (world normals as (n + 1)/2). antialias: blend silhouette edges
+    analytically (gives gradients w.r.t. silhouette vertex positions).
+    """
+    if not isinstance(cameras, Cameras):
+        raise RenderError(f"cameras must be a Cameras batch, got {type(cameras).__name__}")
+    if shading not in SHADING_MODES:
+        raise RenderError(f"unknown shading {shading!r} (one of {', '.join(SHADING_MODES)})")
+    if not isinstance(vertices, Tensor) or not vertices.is_floating_point():
+        raise RenderError("vertices must be a floating-point tensor (V,3) or (B,V,3)")
+    batch = len(cameras)
+    verts = _per_view(vertices, batch, "vertices", 2)
+    if verts.shape[-1] != 3:
+        raise RenderError(f"vertices must end in 3 coordinates, got {tuple(vertices.shape)}")
+    faces = torch.as_tensor(faces, device=verts.device)
+    if faces.ndim != 2 or faces.shape[-1] != 3 or faces.is_floating_point():
+        raise RenderError(f"faces must be (F,3) integer, got {tuple(faces.shape)}")
+    faces = faces.long()
+    cams = cameras.to(device=verts.device, dtype=verts.dtype)
+    h, w = cams.resolution
+
+    pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
+    use_nvdiffrast = nvdiffrast_backend.available(pos)
+    if use_nvdiffrast:
+        frags = nvdiffrast_backend.rasterize(pos, faces, (h, w))
+    else:
+        frags = raster.rasterize(
+            pos, faces, (h, w), near=cams.near, far=cams.far, derivatives=texture is not None
+        )
+    view = frags.view
+
+    # one gather for every per-vertex attribute: normals, positions, colors
+    attrs = [vertex_normals(verts, faces), verts]
+    colors = None
+    if texture is None and vertex_colors is not None:
+        colors = _per_view(
+            torch.as_tensor(vertex_colors, device=verts.device), batch, "vertex_colors", 2
+        )
+        if colors.shape[1:] != (verts.shape[1], 3):
+            raise RenderError(f"vertex_colors must be (V,3) or (B,V,3), got {tuple(colors.shape)}")
+        attrs.append(colors.to(verts.dtype))
+    lead = max(a.shape[0] for a in attrs)
+    values = interpolate_fragments(
+        torch.cat([a.expand(lead, -1, -1) for a in attrs], -1), frags, faces
+    )
+    normal = torch.nn.functional.normalize(values[:, 0:3], dim=-1, eps=1e-20)
+    point = values[:, 3:6]
+    if texture is not None:
+        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture)
+    elif colors is not None:
+        albedo = values[:, 6:9]
+    else:
+        albedo = torch.full(
+            (len(frags.pixel), 3), NEUTRAL_GRAY, dtype=verts.dtype, device=verts.device
+        )
+
+    if shading == "albedo":
+        color = albedo
+    elif shading == "normal":
+        color = normal_color(normal)
+    else:
+        to_eye = cams.eye.index_select(0, view) - point
+        if light_direction is None:
+            # the camera's back axis: a light at the camera
+            to_light = cams.c2w[:, :3, 2].index_select(0, view)
+        else:
+            ld = torch.as_tensor(light_direction, dtype=verts.dtype, device=verts.device)
+            ld = torch.nn.functional.normalize(_per_view(ld, batch, "light_direction", 1), dim=-1)
+            to_light = ld.index_select(0, view) if ld.shape[0] > 1 else ld.expand(len(view), 3)
+        color = lambert(albedo, normal, to_light, to_eye, ambient)
+
+    # rgb and alpha in one scatter over the background (alpha is binary before antialiasing)
+    ones = torch.ones_like(frags.view_depth)[:, None]
+    bg = _background(background, verts, batch, (h, w))
+    image = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1).reshape(-1, 4)
+    image = image.index_put((frags.pixel,), torch.cat([color.to(verts.dtype), ones], -1)).reshape(
+        batch, h, w, 4
+    )
+    geometry = frags.scatter(torch.cat([normal, frags.view_depth[:, None]], -1))
+    if antialias:
+        if use_nvdiffrast:
+            image = nvdiffrast_backend.antialias(image, frags, pos, faces)
+        else:
+            image = raster.antialias(image, frags, pos, faces)
+    rgb, alpha = image[..., :3], image[..., 3:]
+    if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
+        # nothing visible: keep the images on the graph so backward() gives zero gradients
+        zero = 0.0 * pos.sum()
+        rgb, alpha = rgb + zero, alpha + zero
+    return RenderOutput(
+        rgb=rgb,
+        alpha=alpha,
+        normal=geometry[..., :3],
+        depth=geometry[..., 3:],
+        face_id=frags.face_id,
+    )
+
+
+def _texture_albedo(
+    frags: Fragments,
+    faces: Tensor,
+    verts: Tensor,
+    batch: int,
+    uvs: Tensor | None,
+    uv_faces: Tensor | None,
+    tex: Tensor,
+) -> Tensor:
+    """(N,3) albedo per fragment looked up in the texture (trilinear, mip-mapped)."""
+    if uvs is None:
+        raise RenderError("a texture needs uvs (and uv_faces for face-varying UVs)")
+    tex = _per_view(torch.as_tensor(tex, device=verts.device), batch, "texture", 3).to(verts.dtype)
+    if tex.shape[-1] != 3:
+        raise RenderError(f"texture must be (Ht,Wt,3) or (B,Ht,Wt,3), got {tuple(tex.shape)}")
+    uvs = torch.as_tensor(uvs, device=verts.device).to(verts.dtype)
+    corner = faces if uv_faces is None else torch.as_tensor(uv_faces, device=verts.device).long()
+    if corner.shape != faces.shape:
+        raise RenderError(f"uv_faces must be (F,3) like faces, got {tuple(corner.shape)}")
+    if (
+        uvs.ndim != 2
+        or uvs.shape[-1] != 2
+        or (corner.numel() and int(corner.max()) >= uvs.shape[0])
+    ):
+        raise RenderError(
+            f"uvs must be (T,2) covering every index of uv_faces, got {tuple(uvs.shape)}"
+        )
+    uv, uv_dc, uv_dr = interpolate_fragments(uvs, frags, corner, derivatives=True)
+    return raster.texture(tex, uv, frags.view, uv_dc=uv_dc, uv_dr=uv_dr)
