@@ -1,1 +1,36 @@
-"""textmesh4d.static."""
+"""The static stage: NeuS fields and volume rendering, marching cubes, Jacobian refinement,
+UV atlas and texture baking. Imports geometry, render and guidance; nothing after them.
+
+Public API::
+
+    from textmesh4d.static import StaticStage, StaticStageConfig
+    result = StaticStage(config, guidance_3d, guidance_2d).run()   # result.mesh: V_s, F, UVs, texture
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "NeuS": "neus",
+    "NeuSConfig": "neus",
+    "MarchingCubesConfig": "marching_cubes",
+    "extract_mesh": "marching_cubes",
+    "JacobianRefiner": "refine",
+    "RefineConfig": "refine",
+    "TextureConfig": "texture",
+    "bake_texture": "texture",
+    "uv_atlas": "texture",
+    "StaticStage": "stage",
+    "StaticStageConfig": "stage",
+    "StaticResult": "stage",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    # Lazy: sub-modules load on first use.
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,775 @@
+"""The whole text-to-4D pipeline in one run directory, with checkpoints and resume.
+
+``generate``: static stage (text → canonical textured mesh) → dynamic stage (video score
+distillation → L frames) → exports, metrics. ``animate`` (``from_mesh``): a user's mesh
+goes straight to the dynamic stage — its texture if it has one, else its vertex colors,
+else the renderer's neutral gray.
+
+Run directory::
+
+    RUN/
+      config.json            the resolved PipelineConfig (what --resume reads back)
+      run.log                the log
+      metrics.json           loss curves, geometry metrics, CLIP score, wall time, peak memory
+      checkpoints/latest.pt  the last checkpoint (atomic; torch.save, read with weights_only)
+      previews/*.png         renders while running
+      canonical.glb          the static stage's textured mesh (generate only)
+      result.safetensors     canonical vertices, faces, frames, UVs, texture (exact floats)
+      animation.glb/.usd/_obj/.mp4/.gif/_sheet.png   the exports
+
+A checkpoint is written every ``checkpoints.every`` steps of every optimization loop and at
+every phase change; it holds the stage's parameters, optimizer states, every random
+generator (the stages', the guidances', torch's, numpy's, Python's), the step and the
+curves so far. :func:`resume` continues from it exactly: on the CPU with a fixed seed the
+resumed run's results are bit-identical to an uninterrupted run's, and a killed run loses
+at most ``every`` steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import re
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from textmesh4d.config import apply_overrides, load_config, param, to_dict, validate
+from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
+from textmesh4d.errors import ConfigError, TextMesh4DError
+from textmesh4d.export.convert import FORMATS
+from textmesh4d.export.preview import PreviewConfig
+from textmesh4d.fileio import write_with
+from textmesh4d.geometry.mesh import Mesh
+from textmesh4d.guidance.base import Guidance
+from textmesh4d.guidance.clip_score import CLIPScoreConfig
+from textmesh4d.guidance.presets import PriorsPreset, get_preset
+from textmesh4d.render.camera import Cameras
+from textmesh4d.rundir import RunDirectory
+from textmesh4d.static.stage import StaticStage, StaticStageConfig
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoints/latest.pt"
+"""Path of the checkpoint inside a run directory."""
+RESULT_NAME = "result.safetensors"
+"""Path of the exact result tensors inside a run directory."""
+STAGES = ("static", "dynamic", "export", "done")
+"""The pipeline's stages in order (a checkpoint records the one it was taken in)."""
+
+
+# --------------------------------------------------------------------------- config
+@dataclass
+class ExportConfig:
+    """What the run writes at the end."""
+
+    formats: tuple[str, ...] = FORMATS
+    """Export formats (glb, usd, obj, mp4, gif, png)."""
+    fps: float = param(24.0, gt=0)
+    """Playback rate of the animation."""
+    preview: PreviewConfig = field(default_factory=PreviewConfig)
+    """Rendering of the video and contact-sheet exports."""
+
+    def check(self) -> None:
+        unknown = [f for f in self.formats if f not in FORMATS]
+        if unknown:
+            raise ConfigError(
+                f"export.formats: unknown format {unknown[0]!r} (known: {', '.join(FORMATS)})"
+            )
+
+
+@dataclass
+class CheckpointConfig:
+    """Checkpoints and previews while running."""
+
+    every: int = param(50, ge=1)
+    """Steps between checkpoints (a killed run loses at most this many)."""
+    preview_every: int = param(200, ge=0)
+    """Steps between preview images (0: none while running)."""
+    preview_resolution: int = param(128, ge=16, le=2048)
+    """Side of each preview view in pixels."""
+
+
+@dataclass
+class EvaluationConfig:
+    """Measurements written to metrics.json."""
+
+    clip_score: bool = True
+    """Score renders against the prompt with CLIP when its weights are available."""
+    clip: CLIPScoreConfig = field(default_factory=CLIPScoreConfig)
+    """The CLIP model."""
+    views: int = param(4, ge=1)
+    """Views (evenly spaced in azimuth) rendered for the CLIP score."""
+    resolution: int = param(224, ge=16, le=1024)
+    """Side of those renders in pixels."""
+
+
+@dataclass
+class PipelineConfig:
+    """A whole run: priors, both stages, exports, checkpoints, evaluation."""
+
+    prompt: str = ""
+    """The text prompt."""
+    seed: int = 0
+    """Seed of every random draw of the run (stages and priors)."""
+    preset: str = "paper"
+    """Name of the preset the run started from (paper or cpu-tiny)."""
+    device: str = "auto"
+    """Torch device: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda``, ``cuda:1``..."""
+    from_mesh: str | None = None
+    """Start at the dynamic stage with this mesh file instead of the static stage."""
+    priors: PriorsPreset = field(default_factory=PriorsPreset)
+    """The priors: multi-view and 2-D terms of the static stage, video term of the dynamic stage."""
+    static: StaticStageConfig = field(default_factory=StaticStageConfig)
+    """The static stage."""
+    dynamic: DynamicStageConfig = field(default_factory=DynamicStageConfig)
+    """The dynamic stage."""
+    export: ExportConfig = field(default_factory=ExportConfig)
+    """Exports."""
+    checkpoints: CheckpointConfig = field(default_factory=CheckpointConfig)
+    """Checkpoints and previews."""
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    """Metrics."""
+
+    threads: int = param(0, ge=0)
+    """CPU threads of torch (0: torch's default, read at the start). Re-applied at every step,
+    since native libraries may change the shared OpenMP setting; a fixed count is what makes
+    CPU runs repeat bit for bit."""
+
+    def check(self) -> None:
+        if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
+            raise ConfigError(f"device={self.device!r} is not auto, cpu, cuda, cuda:N or mps")
+
+
+def paper_config() -> PipelineConfig:
+    """The method's settings (GPU, published weights)."""
+    return PipelineConfig(preset="paper", priors=get_preset("paper"))
+
+
+def cpu_tiny_config() -> PipelineConfig:
+    """Tiny random priors and tiny stages: the whole plumbing on a CPU in well under a minute."""
+    cfg = PipelineConfig(preset="cpu-tiny", priors=get_preset("cpu-tiny"), device="cpu")
+    s = cfg.static
+    s.neus.encoding.kind = "hashgrid"
+    h = s.neus.encoding.hashgrid
+    h.levels, h.log2_hashmap_size, h.base_resolution, h.per_level_scale = 4, 10, 8, 1.5
+    s.neus.sdf.hidden, s.neus.color.hidden = 16, 16
+    (
+        s.neus.render.num_samples,
+        s.neus.render.occupancy_resolution,
+        s.neus.render.cos_anneal_end_steps,
+    ) = 16, 16, 8
+    s.optim.steps = 8
+    s.views.resolution = 32
+    s.marching_cubes.resolution, s.marching_cubes.target_faces = 32, 600
+    s.refine.steps, s.refine.dof_samples = 4, 256
+    s.texture.resolution, s.texture.padding = 64, 2
+    d = cfg.dynamic
+    d.num_frames, d.resolution, d.steps, d.views_per_step, d.dof_samples = 4, 32, 6, 1, 256
+    cfg.export.preview = PreviewConfig(resolution=64, sheet_frames=2, sheet_views=2, batch=8)
+    cfg.checkpoints.every, cfg.checkpoints.preview_every, cfg.checkpoints.preview_resolution = (
+        2,
+        4,
+        32,
+    )
+    cfg.evaluation.resolution = 64
+    return cfg
+
+
+PIPELINE_PRESETS: dict[str, Callable[[], PipelineConfig]] = {
+    "paper": paper_config,
+    "cpu-tiny": cpu_tiny_config,
+}
+"""Preset name → full pipeline config."""
+
+
+def resolve_config(
+    preset: str = "paper",
+    *,
+    prompt: str | None = None,
+    seed: int | None = None,
+    frames: int | None = None,
+    from_mesh: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> PipelineConfig:
+    """The config of a new run: ``preset``, then seed/frames/mesh options, then ``key.sub=value`` overrides.
+
+    The seed is copied into every prior and the dynamic stage, so one number fixes the
+    run. Unknown keys and out-of-range values raise ConfigError here, before any work.
+    """
+    if preset not in PIPELINE_PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PIPELINE_PRESETS)})")
+    cfg = PIPELINE_PRESETS[preset]()
+    if prompt is not None:
+        cfg.prompt = prompt
+    if seed is not None:
+        cfg.seed = seed
+    for prior in (cfg.priors.mvdream, cfg.priors.sds, cfg.priors.vsd, cfg.priors.video):
+        prior.seed = cfg.seed
+    cfg.dynamic.seed = cfg.seed
+    if frames is not None:
+        cfg.dynamic.num_frames = frames
+    if from_mesh is not None:
+        cfg.from_mesh = str(from_mesh)
+    cfg = apply_overrides(cfg, list(overrides))
+    if not cfg.prompt.strip():
+        raise ConfigError("the prompt is empty")
+    validate(cfg)
+    return cfg
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class RunResult:
+    """What a finished run produced."""
+
+    run_dir: Path
+    """The run directory."""
+    mesh: Mesh
+    """The canonical mesh the frames deform (V_s, F, UVs and texture or colors)."""
+    frames: torch.Tensor
+    """(L,V,3) the animation."""
+    exports: dict[str, Path]
+    """Format → written path."""
+    metrics: dict[str, Any]
+    """What metrics.json holds."""
+
+
+# --------------------------------------------------------------------------- state helpers
+def _guidance_state(guidance: Guidance | None) -> dict:
+    """A guidance's own state: its random generator and trainable parameters (e.g. VSD's LoRA)."""
+    if guidance is None:
+        return {}
+    gen = getattr(guidance, "generator", None)
+    return {
+        "generator": gen.get_state() if isinstance(gen, torch.Generator) else None,
+        "params": [p.detach().clone() for p in guidance.parameters()],
+    }
+
+
+def _load_guidance_state(guidance: Guidance | None, state: dict) -> None:
+    if guidance is None or not state:
+        return
+    gen = getattr(guidance, "generator", None)
+    if isinstance(gen, torch.Generator) and state["generator"] is not None:
+        gen.set_state(state["generator"])
+    with torch.no_grad():
+        for p, saved in zip(guidance.parameters(), state["params"]):
+            p.copy_(saved)
+
+
+def _rng_state() -> dict:
+    # libraries may draw from numpy's legacy global generator: it is part of the state
+    np_state = np.random.get_state()  # noqa: NPY002
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))  # noqa: NPY002
+    random.setstate(_tuples(state["python"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _tuples(x):
+    """Lists back to tuples (random.setstate needs the exact nesting)."""
+    return tuple(_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+def _peak_memory(device: torch.device) -> dict[str, int]:
+    out = {"cpu_max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    if device.type == "cuda":
+        out["cuda_max_allocated_bytes"] = int(torch.cuda.max_memory_allocated(device))
+    return out
+
+
+def _curves(history: list[dict[str, float]]) -> dict[str, list[float]]:
+    keys: list[str] = []
+    for record in history:
+        keys += [k for k in record if k not in keys]
+    return {k: [r.get(k, float("nan")) for r in history] for k in keys}
+
+
+def _save_png(path: Path, images: torch.Tensor) -> None:
+    """Write (N,H,W,3) images side by side as one PNG, atomically."""
+    from PIL import Image
+
+    row = torch.cat(list(images.detach().clamp(0, 1).cpu()), dim=1)
+    data = (row.numpy() * 255.0 + 0.5).astype(np.uint8)
+    write_with(path, lambda tmp: Image.fromarray(data).save(tmp, format="PNG"))
+
+
+def _turntable(views: int, resolution: int, device: torch.device, distance: float = 2.4) -> Cameras:
+    azimuth = torch.arange(views, dtype=torch.float32) * (360.0 / views)
+    return Cameras.orbit(15.0, azimuth, distance, 40.0, (resolution, resolution)).to(device)
+
+
+# --------------------------------------------------------------------------- the run
+class _Run:
+    """One execution of a run directory's config, fresh or from its checkpoint."""
+
+    def __init__(self, config: PipelineConfig, run: RunDirectory, *, progress: bool) -> None:
+        self.config = config
+        self.run = run
+        self.progress = progress
+        name = config.device
+        self.device = torch.device(
+            ("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name
+        )
+        self.timings: dict[str, float] = {}
+        self.stage_name = "dynamic" if config.from_mesh else "static"
+        self.static: StaticStage | None = None
+        self.dynamic: DynamicStage | None = None
+        self.dynamic_step = 0
+        self.dynamic_history: list[dict[str, float]] = []
+        self.frames: torch.Tensor | None = None
+        self.exports: dict[str, Path] = {}
+        self._inputs: tuple[Mesh, torch.Tensor | None, Mesh] | None = None
+        self.saved_rng: dict | None = None
+        """Random states of a checkpoint, set where its loop resumes."""
+        self.saved_dynamic: dict | None = None
+        """The dynamic stage's part of a checkpoint, loaded once the stage is built."""
+        self.threads_at_start = torch.get_num_threads()
+        self.threads = self.threads_at_start
+        self._mark = time.perf_counter()
+
+    # ----------------------------------------------------------------- building
+    def build(self) -> None:
+        from textmesh4d.guidance.registry import build_guidance
+
+        cfg = self.config
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed % 2**32)  # noqa: NPY002
+        random.seed(cfg.seed)
+        p = cfg.priors
+        self.guidance_3d = self.guidance_2d = None
+        if not cfg.from_mesh:
+            self.guidance_3d = build_guidance(p.mvdream, cfg.prompt, device=self.device)
+            self.guidance_2d = build_guidance(p.static_2d_config, cfg.prompt, device=self.device)
+        self.guidance_video = build_guidance(p.video, cfg.prompt, device=self.device)
+        if p.uses_random_weights:
+            log.warning(
+                "the priors of preset %s have tiny RANDOM weights: outputs show the plumbing only",
+                p.name,
+            )
+        if not cfg.from_mesh:
+            self.static = StaticStage(
+                cfg.static,
+                self.guidance_3d,
+                self.guidance_2d,
+                device=self.device,
+                seed=cfg.seed,
+                progress=self.progress,
+            )
+
+    def guidances(self) -> dict[str, Guidance | None]:
+        return {"3d": self.guidance_3d, "2d": self.guidance_2d, "video": self.guidance_video}
+
+    def start_threads(self) -> None:
+        """Fix the CPU thread count for the run, after the renderer's thread pool has started."""
+        from textmesh4d.render import render
+
+        # the rasterizer's compiled kernels start their OpenMP pool on first use, which resets
+        # the thread count torch reads: start it now, so that no step sees the count change
+        tri = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        with torch.no_grad():
+            render(tri, torch.tensor([[0, 1, 2]]), _turntable(1, 8, torch.device("cpu")))
+        self.threads = self.config.threads or self.threads_at_start
+        self.pin_threads()
+
+    def pin_threads(self) -> None:
+        if torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
+
+    # ----------------------------------------------------------------- checkpoints
+    def _tick(self) -> None:
+        self._tick_as(self.stage_name)
+
+    def _tick_as(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self._mark
+        self._mark = now
+
+    def checkpoint(self) -> None:
+        self._tick()
+        state: dict[str, Any] = {
+            "version": 1,
+            "stage": self.stage_name,
+            "timings": dict(self.timings),
+            "rng": _rng_state(),
+            "guidances": {k: _guidance_state(g) for k, g in self.guidances().items()},
+        }
+        if self.static is not None:
+            state["static"] = self.static.state_dict()
+        if self.dynamic is not None:
+            state["dynamic"] = self._dynamic_state()
+        if self.frames is not None:
+            state["frames"] = self.frames
+        write_with(self.run.path_for(CHECKPOINT_NAME), lambda tmp: torch.save(state, tmp))
+        self.write_metrics(final=False)
+
+    def restore(self, state: dict) -> None:
+        """Load a checkpoint into the freshly built run (random states are set by the loops)."""
+        if state.get("version") != 1 or state.get("stage") not in STAGES:
+            raise TextMesh4DError(
+                f"{self.run.path / CHECKPOINT_NAME} is not a checkpoint of this version"
+            )
+        self.stage_name = str(state["stage"])
+        self.timings = {k: float(v) for k, v in state["timings"].items()}
+        self.saved_rng = state["rng"]
+        for key, guidance in self.guidances().items():
+            _load_guidance_state(guidance, state["guidances"].get(key, {}))
+        if self.static is not None and "static" in state:
+            self.static.load_state_dict(state["static"])
+        self.saved_dynamic = state.get("dynamic")
+        self.frames = state.get("frames")
+        log.info("resuming at stage %s", self.stage_name)
+
+    def _resume_rng(self) -> None:
+        # set once, right where the interrupted loop stood, after everything is rebuilt
+        if self.saved_rng is not None:
+            _set_rng_state(self.saved_rng)
+            self.saved_rng = None
+
+    def _dynamic_state(self) -> dict:
+        d = self.dynamic
+        assert d is not None
+        return {
+            "step": self.dynamic_step,
+            "field": d.field.state_dict() if d.field is not None else None,
+            "vertex_offsets": d.vertex_offsets.detach() if d.vertex_offsets is not None else None,
+            "optimizer": d.optimizer.state_dict(),
+            "generator": d.generator.get_state(),
+            "history": list(self.dynamic_history),
+        }
+
+    def _load_dynamic_state(self, state: dict) -> None:
+        d = self.dynamic
+        assert d is not None
+        self.dynamic_step = int(state["step"])
+        with torch.no_grad():
+            if d.field is not None:
+                d.field.load_state_dict(state["field"])
+            if d.vertex_offsets is not None:
+                d.vertex_offsets.copy_(state["vertex_offsets"])
+        d.optimizer.load_state_dict(state["optimizer"])
+        d.generator.set_state(state["generator"])
+        self.dynamic_history = list(state["history"])
+
+    # ----------------------------------------------------------------- stages
+    def static_hook(self, stage: StaticStage) -> None:
+        self.pin_threads()
+        c = self.config.checkpoints
+        if stage.phase in ("neus", "refine") and stage.step > 0:
+            if c.preview_every and stage.step % c.preview_every == 0:
+                cams = _turntable(4, c.preview_resolution, self.device)
+                _save_png(
+                    self.run.path_for(f"previews/static_{stage.phase}_{stage.step:06d}.png"),
+                    stage.preview(cams),
+                )
+            if stage.step % c.every == 0:
+                self.checkpoint()
+        else:  # a phase change
+            self.checkpoint()
+
+    def run_static(self) -> None:
+        assert self.static is not None
+        self._resume_rng()
+        self.static.run(self.static_hook)
+        self.stage_name = "dynamic"
+        self.checkpoint()
+
+    def dynamic_inputs(self) -> tuple[Mesh, torch.Tensor | None, Mesh]:
+        """(mesh handed to the dynamic stage, its static offsets ΔJ_s, canonical mesh for export)."""
+        if self._inputs is None:
+            self._inputs = self._make_dynamic_inputs()
+        return self._inputs
+
+    def _make_dynamic_inputs(self) -> tuple[Mesh, torch.Tensor | None, Mesh]:
+        if self.config.from_mesh:
+            mesh = load_user_mesh(self.config.from_mesh).to(self.device)
+            return mesh, None, mesh
+        assert self.static is not None and self.static.result is not None
+        res = self.static.result
+        m = res.mesh
+        rest = Mesh(res.rest_vertices, m.faces, uvs=m.uvs, uv_faces=m.uv_faces, texture=m.texture)
+        eye = torch.eye(3, dtype=res.static_jacobians.dtype, device=res.static_jacobians.device)
+        return rest, res.static_jacobians - eye, m
+
+    def run_dynamic(self) -> None:
+        cfg = self.config
+        mesh, offsets, _ = self.dynamic_inputs()
+        self.dynamic = DynamicStage(mesh, self.guidance_video, cfg.dynamic, static_offsets=offsets)
+        if self.saved_dynamic is not None:
+            self._load_dynamic_state(self.saved_dynamic)
+            self.saved_dynamic = None
+        self._resume_rng()
+        steps = cfg.dynamic.steps
+        c = cfg.checkpoints
+        with tqdm(
+            total=steps,
+            initial=self.dynamic_step,
+            desc="dynamic",
+            disable=not self.progress,
+            leave=False,
+        ) as bar:
+            while self.dynamic_step < steps:
+                self.pin_threads()
+                record = self.dynamic.step(self.dynamic_step)
+                self.dynamic_history.append(record)
+                self.dynamic_step += 1
+                bar.set_postfix(loss=f"{record['total']:.4g}", refresh=False)
+                bar.update(1)
+                if c.preview_every and self.dynamic_step % c.preview_every == 0:
+                    self.preview_dynamic()
+                if self.dynamic_step % c.every == 0:
+                    self.checkpoint()
+        with torch.no_grad():
+            self.frames = self.dynamic.frames().detach().float()
+        self.stage_name = "export"
+        self.checkpoint()
+
+    @torch.no_grad()
+    def preview_dynamic(self) -> None:
+        from textmesh4d.render import render
+
+        assert self.dynamic is not None
+        frames = self.dynamic.frames().detach()
+        pick = torch.linspace(0, frames.shape[0] - 1, min(4, frames.shape[0])).round().long()
+        m = self.dynamic.mesh
+        cams = _turntable(
+            1, self.config.checkpoints.preview_resolution, self.device
+        ).repeat_interleave(len(pick))
+        out = render(
+            frames[pick],
+            m.faces,
+            cams,
+            vertex_colors=m.vertex_colors,
+            uvs=m.uvs,
+            uv_faces=m.uv_faces,
+            texture=m.texture,
+        )
+        _save_png(self.run.path_for(f"previews/dynamic_{self.dynamic_step:06d}.png"), out.rgb)
+
+    def run_export(self) -> dict[str, Path]:
+        from safetensors.torch import save_file
+
+        from textmesh4d.export import MeshSequence, write_all
+
+        assert self.frames is not None
+        _, _, canonical = self.dynamic_inputs()
+        seq = MeshSequence(canonical.to("cpu"), self.frames.cpu(), fps=self.config.export.fps)
+        tensors = {
+            "canonical_vertices": canonical.vertices,
+            "faces": canonical.faces,
+            "frames": self.frames,
+        }
+        for name in ("uvs", "uv_faces", "texture", "vertex_colors"):
+            if getattr(canonical, name) is not None:
+                tensors[name] = getattr(canonical, name)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+        write_with(self.run.path_for(RESULT_NAME), lambda tmp: save_file(tensors, str(tmp)))
+        if self.static is not None:
+            still = MeshSequence(
+                canonical.to("cpu"), canonical.vertices[None].cpu(), fps=self.config.export.fps
+            )
+            write_all(still, self.run.path, formats=("glb",), force=True, stem="canonical")
+        # the run directory is this run's own: exports left by an interrupted attempt are replaced
+        paths = write_all(
+            seq,
+            self.run.path,
+            formats=self.config.export.formats,
+            force=True,
+            preview=self.config.export.preview,
+        )
+        self.exports = paths
+        return paths
+
+    # ----------------------------------------------------------------- metrics
+    def write_metrics(self, final: bool) -> dict[str, Any]:
+        cfg = self.config
+        metrics: dict[str, Any] = {
+            "prompt": cfg.prompt,
+            "preset": cfg.preset,
+            "seed": cfg.seed,
+            "device": str(self.device),
+            "finished": final,
+            "stage": self.stage_name,
+            "priors": cfg.priors.describe(),
+            "wall_time_seconds": dict(self.timings),
+            "peak_memory": _peak_memory(self.device),
+        }
+        curves: dict[str, list[float]] = {}
+        if self.static is not None:
+            curves.update({f"static/{k}": v for k, v in self.static.history.items()})
+            if self.static.extraction is not None:
+                metrics["marching_cubes"] = to_dict(self.static.extraction)
+        curves.update({f"dynamic/{k}": v for k, v in _curves(self.dynamic_history).items()})
+        metrics["loss_curves"] = curves
+        if final:
+            metrics.update(self.final_metrics())
+        self.run.write_metrics(metrics)
+        return metrics
+
+    def final_metrics(self) -> dict[str, Any]:
+        from textmesh4d.geometry.metrics import sequence_metrics
+
+        assert self.frames is not None
+        _, _, canonical = self.dynamic_inputs()
+        out: dict[str, Any] = {
+            "geometry": sequence_metrics(
+                self.frames.cpu(), canonical.vertices.detach().cpu(), canonical.faces.cpu()
+            ),
+            "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
+        }
+        out["clip"] = self.clip_score(canonical)
+        return out
+
+    @torch.no_grad()
+    def clip_score(self, canonical: Mesh) -> dict[str, Any]:
+        from textmesh4d.errors import ModelNotAvailableError
+        from textmesh4d.guidance.clip_score import CLIPScorer
+        from textmesh4d.render import render
+
+        e = self.config.evaluation
+        if not e.clip_score:
+            return {"clip_score": None, "reason": "switched off (evaluation.clip_score=false)"}
+        try:
+            scorer = CLIPScorer.load(e.clip)
+        except ModelNotAvailableError as exc:
+            return {"clip_score": None, "reason": str(exc)}
+        assert self.frames is not None
+        frames = self.frames.to(self.device)
+        cams = _turntable(e.views, e.resolution, self.device)
+        views = []
+        for v in range(e.views):
+            out = render(
+                frames,
+                canonical.faces,
+                cams[v].repeat_interleave(len(frames)),
+                vertex_colors=canonical.vertex_colors,
+                uvs=canonical.uvs,
+                uv_faces=canonical.uv_faces,
+                texture=canonical.texture,
+            )
+            views.append(out.rgb)
+        return scorer.score_run(torch.stack(views), self.config.prompt)
+
+    # ----------------------------------------------------------------- driver
+    def execute(self, checkpoint: dict | None) -> RunResult:
+        try:
+            return self._execute(checkpoint)
+        finally:
+            torch.set_num_threads(self.threads_at_start)
+
+    def _execute(self, checkpoint: dict | None) -> RunResult:
+        with self.run.logging():
+            check_priors(self.config)
+            self.start_threads()
+            self.build()
+            self._tick_as("setup")
+            if checkpoint is not None:
+                setup = self.timings.get("setup", 0.0)
+                self.restore(checkpoint)
+                self.timings["setup"] = self.timings.get("setup", 0.0) + setup
+            else:
+                self.checkpoint()
+            if self.stage_name == "static":
+                self.run_static()
+            if self.stage_name == "dynamic":
+                self.run_dynamic()
+            if self.stage_name in ("export", "done"):
+                exports = self.run_export()
+                self.stage_name = "done"
+                self.checkpoint()  # a resume of a finished run only writes the exports again
+                metrics = self.write_metrics(final=True)
+            _, _, canonical = self.dynamic_inputs()
+            log.info("run finished: %s", self.run.path)
+            assert self.frames is not None
+            return RunResult(self.run.path, canonical, self.frames, exports, metrics)
+
+
+def check_priors(config: PipelineConfig) -> None:
+    """The priors' clear ModelNotAvailableError for missing weights, before any work."""
+    from textmesh4d.guidance.registry import check_models
+
+    p = config.priors
+    check_models(*([p.video] if config.from_mesh else [p.mvdream, p.static_2d_config, p.video]))
+
+
+def load_user_mesh(path: str | Path) -> Mesh:
+    """A user's mesh for the dynamic stage: normalized into the unit box, material kept.
+
+    Its texture (with UVs) if it has one, else its vertex colors, else none (the renderer's
+    neutral gray). Exports undo the normalization.
+    """
+    from textmesh4d.geometry.mesh import load_mesh
+
+    mesh = load_mesh(path, normalize=True)
+    if mesh.texture is not None and mesh.has_uvs:
+        mesh.vertex_colors = None
+    else:
+        mesh.texture = None
+        if mesh.vertex_colors is None:
+            log.info("%s has neither a texture nor vertex colors: using a neutral material", path)
+    return mesh
+
+
+def generate(
+    config: PipelineConfig, out: str | Path, *, force: bool = False, progress: bool = True
+) -> RunResult:
+    """Run ``config`` into the new run directory ``out`` (refused if it holds files, unless ``force``)."""
+    validate(config)
+    if not force:
+        check_writable_run(out)
+    check_priors(config)
+    if config.from_mesh:
+        load_user_mesh(
+            config.from_mesh
+        )  # a bad mesh file fails here, before the run directory exists
+    run = RunDirectory(out, force=force)
+    run.save_config(config)
+    return _Run(config, run, progress=progress).execute(None)
+
+
+def check_writable_run(out: str | Path) -> None:
+    """OutputExistsError if ``out`` exists and holds files (what RunDirectory refuses), without creating it."""
+    from textmesh4d.errors import OutputExistsError
+
+    path = Path(out)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise OutputExistsError(f"{path} exists and is not empty; pass --force to reuse it")
+
+
+def resume(run_dir: str | Path, *, progress: bool = True) -> RunResult:
+    """Continue the run in ``run_dir`` from its last checkpoint, with the config it was started with."""
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise ConfigError(f"{run_dir} is not a run directory (no config.json)")
+    config = load_config(PipelineConfig, config_path)
+    run = RunDirectory(run_dir, force=True)
+    ckpt_path = run.path / CHECKPOINT_NAME
+    checkpoint = None
+    if ckpt_path.is_file():
+        try:
+            checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a torn or foreign file: say which, do not guess
+            raise TextMesh4DError(f"cannot read checkpoint {ckpt_path}: {exc}") from None
+    return _Run(config, run, progress=progress).execute(checkpoint)
