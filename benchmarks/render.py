@@ -21,11 +21,14 @@ threads, so memory is per case. Times are medians of ``--repeats`` runs after a 
     python benchmarks/render.py --quick          # 10k faces, 128² and 256², batch 1 and 16
     python benchmarks/render.py --json out.json
     python benchmarks/render.py --device cuda    # CUDA, when present
+    python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -77,11 +80,21 @@ def _scene(target_faces: int, resolution: int, batch: int, device: str):
 
 
 def _worker(
-    method: str, target_faces: int, resolution: int, batch: int, repeats: int, device: str
+    method: str,
+    target_faces: int,
+    resolution: int,
+    batch: int,
+    repeats: int,
+    device: str,
+    backend: str = "auto",
 ) -> dict:
     import torch
 
     vertices, faces, colors, cams = _scene(target_faces, resolution, batch, device)
+    compiled = backend != "torch" and not device.startswith("cuda")
+    if method == "ours" and compiled and importlib.util.find_spec("numba") is not None:
+        # numba and LLVM are libraries loaded once per process, not per-case memory
+        importlib.import_module("textmesh4d.render.cpu_kernels")
     before = _peak_rss_mib()
     # on CPU the worker's own CPU time: other load on a shared machine does not count
     clock = time.perf_counter if device.startswith("cuda") else time.process_time
@@ -90,7 +103,9 @@ def _worker(
 
         def forward():
             with torch.no_grad():
-                render(vertices, faces, cams, vertex_colors=colors, shading="lambert")
+                render(
+                    vertices, faces, cams, vertex_colors=colors, shading="lambert", backend=backend
+                )
 
         grad = torch.rand(
             batch, resolution, resolution, 3, generator=torch.Generator().manual_seed(1)
@@ -99,7 +114,7 @@ def _worker(
         def forward_backward():
             v = vertices.clone().requires_grad_(True)
             c = colors.clone().requires_grad_(True)
-            out = render(v, faces, cams, vertex_colors=c, shading="lambert")
+            out = render(v, faces, cams, vertex_colors=c, shading="lambert", backend=backend)
             out.rgb.backward(grad)
 
         sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
@@ -149,6 +164,7 @@ def _worker(
         "resolution": resolution,
         "batch": batch,
         "device": device,
+        "backend": backend if method == "ours" else "deodr",
         "forward_ms_per_frame": 1000.0 * t_fwd / batch,
         "forward_backward_ms_per_frame": 1000.0 * t_both / batch,
         "peak_mib": peak,
@@ -166,6 +182,7 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
         str(batch),
     ]
     cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
+    cmd += ["--backend", args.backend]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -194,6 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--device", default="cpu", help="device of our renderer (cpu, cuda)")
+    parser.add_argument(
+        "--backend",
+        choices=("auto", "torch", "numba"),
+        default="auto",
+        help="our renderer's backend (auto: numba on CPU when importable)",
+    )
     parser.add_argument("--no-deodr", action="store_true", help="skip DEODR even when installed")
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -203,7 +226,17 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
         method, faces, res, batch = args.worker
         print(
-            json.dumps(_worker(method, int(faces), int(res), int(batch), args.repeats, args.device))
+            json.dumps(
+                _worker(
+                    method,
+                    int(faces),
+                    int(res),
+                    int(batch),
+                    args.repeats,
+                    args.device,
+                    args.backend,
+                )
+            )
         )
         return 0
 
@@ -220,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         f" | {'DEODR fwd':>9} {'DEODR f+b':>9} | {'fwd ratio':>9} {'f+b ratio':>9}"
     )
     print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"{args.threads} thread(s), device {args.device}")  # fmt: skip
+          f"{args.threads} thread(s), device {args.device}, backend {args.backend}")  # fmt: skip
     print(header)
     print("-" * len(header))
     for target, res, batch in cases:
@@ -256,7 +289,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         from textmesh4d.fileio import write_json
 
-        write_json(args.json, {"threads": args.threads, "device": args.device, "cases": rows})
+        write_json(
+            args.json,
+            {
+                "threads": args.threads,
+                "device": args.device,
+                "backend": args.backend,
+                "cases": rows,
+            },
+        )
     return 0
 
 

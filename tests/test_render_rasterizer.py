@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import pytest
@@ -14,6 +15,15 @@ from textmesh4d.render.rasterizer import antialias, edge_topology, interpolate, 
 
 H, W = 24, 32
 D64 = torch.float64
+BACKENDS = [
+    "torch",
+    pytest.param(
+        "numba",
+        marks=pytest.mark.skipif(
+            importlib.util.find_spec("numba") is None, reason="the compiled CPU path needs numba"
+        ),
+    ),
+]
 
 
 def clip_from_pixels(xy: torch.Tensor, w: torch.Tensor | float = 1.0) -> torch.Tensor:
@@ -29,9 +39,10 @@ def quad(x0: float, x1: float, y0: float, y1: float) -> tuple[torch.Tensor, torc
     return clip_from_pixels(xy)[None], torch.tensor([[0, 1, 2], [0, 2, 3]])
 
 
-def test_axis_aligned_quad_covers_exactly_the_pixel_centers_inside():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_axis_aligned_quad_covers_exactly_the_pixel_centers_inside(backend):
     pos, faces = quad(3.2, 11.7, 4.0, 9.5)
-    frags = rasterize(pos, faces, (H, W))
+    frags = rasterize(pos, faces, (H, W), backend=backend)
     mask = frags.mask[0, ..., 0]
     rows = (torch.arange(H) + 0.5)[:, None]
     cols = (torch.arange(W) + 0.5)[None, :]
@@ -39,41 +50,47 @@ def test_axis_aligned_quad_covers_exactly_the_pixel_centers_inside():
     torch.testing.assert_close(mask, expected)
 
 
-def test_tessellated_quad_is_watertight():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tessellated_quad_is_watertight(backend):
     v, f = grid(13, 9, width=1.7, height=1.1)  # irregular pixel positions of vertices
     cams = Cameras.look_at(
         torch.tensor([[0.1, 0.05, 2.0]]), (0.1, 0.05, 0.0), fov_deg=50.0, resolution=(H, W)
     )
     pos = cams.transform_points(v)
-    tess = rasterize(pos, f, (H, W)).mask
+    tess = rasterize(pos, f, (H, W), backend=backend).mask
     corners = torch.tensor(
         [[-0.85, -0.55, 0.0], [0.85, -0.55, 0.0], [0.85, 0.55, 0.0], [-0.85, 0.55, 0.0]]
     )
     coarse = rasterize(
-        cams.transform_points(corners), torch.tensor([[0, 1, 2], [0, 2, 3]]), (H, W)
+        cams.transform_points(corners),
+        torch.tensor([[0, 1, 2], [0, 2, 3]]),
+        (H, W),
+        backend=backend,
     ).mask
     torch.testing.assert_close(tess, coarse)
 
 
-def test_pixel_centers_on_a_shared_edge_are_drawn_once():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pixel_centers_on_a_shared_edge_are_drawn_once(backend):
     # the diagonal of a square quad runs exactly through the pixel centers of a diagonal
     pos, faces = quad(0.0, float(H), 0.0, float(H))
-    frags = rasterize(pos, faces, (H, W))
+    frags = rasterize(pos, faces, (H, W), backend=backend)
     assert (frags.face_id[0, :, :H] >= 0).all() and (frags.face_id[0, :, H:] == -1).all()
     # both faces contain the diagonal's centers at the same depth: the lower face index wins
     diagonal = torch.arange(H)
     assert (frags.face_id[0, diagonal, diagonal] == 0).all()
 
 
-def test_perspective_correct_interpolation_on_a_slanted_quad():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_perspective_correct_interpolation_on_a_slanted_quad(backend):
     # a plane through the origin tilted 60° about x, seen from z = 3
     cams = Cameras.orbit(0.0, 0.0, 3.0, 50.0, (H, W)).to(dtype=D64)
     s, c = math.sin(math.radians(60)), math.cos(math.radians(60))
     corners = torch.tensor([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=D64)
     verts = torch.stack([corners[:, 0], corners[:, 1] * c, -corners[:, 1] * s], -1)
     faces = torch.tensor([[0, 1, 2], [0, 2, 3]])
-    frags = rasterize(cams.transform_points(verts), faces, (H, W))
-    point = interpolate(verts, frags, faces)[0]
+    frags = rasterize(cams.transform_points(verts), faces, (H, W), backend=backend)
+    point = interpolate(verts, frags, faces, backend=backend)[0]
     depth = frags.depth[0, ..., 0]
     # analytic: the ray through each pixel center meets the plane n·x = 0, n = (0, s, c)
     rows, cols = torch.meshgrid(
@@ -97,7 +114,8 @@ def test_perspective_correct_interpolation_on_a_slanted_quad():
     assert torch.equal(covered, inside)
 
 
-def test_near_plane_clips_per_pixel_and_geometry_behind_the_eye_never_draws():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_near_plane_clips_per_pixel_and_geometry_behind_the_eye_never_draws(backend):
     # a floor quad reaching from far in front of the camera to behind it
     cams = Cameras.look_at(
         torch.tensor([[0.0, 1.0, 0.0]]), (0.0, 1.0, -1.0), fov_deg=90.0, resolution=(H, W), near=0.5
@@ -105,7 +123,9 @@ def test_near_plane_clips_per_pixel_and_geometry_behind_the_eye_never_draws():
     cams = cams.to(dtype=D64)
     verts = torch.tensor([[-5, 0, 3], [5, 0, 3], [5, 0, -10], [-5, 0, -10.0]], dtype=D64)
     faces = torch.tensor([[0, 1, 2], [0, 2, 3]])
-    frags = rasterize(cams.transform_points(verts), faces, (H, W), near=cams.near, far=cams.far)
+    frags = rasterize(
+        cams.transform_points(verts), faces, (H, W), near=cams.near, far=cams.far, backend=backend
+    )
     depth = frags.depth[0, ..., 0]
     rows, cols = torch.meshgrid(
         torch.arange(H, dtype=D64), torch.arange(W, dtype=D64), indexing="ij"
@@ -121,9 +141,10 @@ def test_near_plane_clips_per_pixel_and_geometry_behind_the_eye_never_draws():
     torch.testing.assert_close(depth[covered], t[covered], atol=1e-9, rtol=0)
 
 
-def test_degenerate_and_sub_pixel_faces_are_harmless():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_degenerate_and_sub_pixel_faces_are_harmless(backend):
     pos, faces = quad(4.0, 20.0, 3.0, 15.0)
-    base = rasterize(pos, faces, (H, W))
+    base = rasterize(pos, faces, (H, W), backend=backend)
     xy = [
         [6.0, 6.0],
         [7.5, 7.5],
@@ -140,27 +161,29 @@ def test_degenerate_and_sub_pixel_faces_are_harmless():
     # repeated vertex, collinear, all three the same, tiny between pixel centers, tiny on one center
     bad = torch.tensor([[4, 4, 6], [4, 5, 6], [5, 5, 5], [7, 8, 9], [10, 11, 12]])
     faces2 = torch.cat([faces, bad])
-    frags = rasterize(pos2, faces2, (H, W))
+    frags = rasterize(pos2, faces2, (H, W), backend=backend)
     changed = frags.face_id != base.face_id
     # the tiny face on a pixel center changes that pixel only
     assert changed.sum() == 1 and frags.face_id[0, 8, 11] == 6
-    color = interpolate(torch.rand(13, 3, dtype=D64), frags, faces2)
-    out = antialias(torch.cat([color, frags.mask], -1), frags, pos2, faces2)
+    color = interpolate(torch.rand(13, 3, dtype=D64), frags, faces2, backend=backend)
+    out = antialias(torch.cat([color, frags.mask], -1), frags, pos2, faces2, backend=backend)
     out.sum().backward()
     assert torch.isfinite(out).all() and torch.isfinite(pos2.grad).all()
 
 
-def test_antialias_gives_the_exact_coverage_of_a_vertical_edge():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_antialias_gives_the_exact_coverage_of_a_vertical_edge(backend):
     for x_edge in (10.2, 10.5, 10.8, 11.3):
         pos, faces = quad(4.0, x_edge, 5.0, 20.0)
-        frags = rasterize(pos, faces, (H, W))
-        alpha = antialias(frags.mask, frags, pos, faces)[0, ..., 0]
+        frags = rasterize(pos, faces, (H, W), backend=backend)
+        alpha = antialias(frags.mask, frags, pos, faces, backend=backend)[0, ..., 0]
         # every row inside [5, 20] covers x_edge − 4 pixels: the boundary columns fractionally
         torch.testing.assert_close(alpha[5:20].sum(-1), torch.full((15,), x_edge - 4.0, dtype=D64))
         assert alpha[:5].sum() == 0 and alpha[20:].sum() == 0
 
 
-def test_antialias_gradient_matches_finite_differences():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_antialias_gradient_matches_finite_differences(backend):
     pos, faces = quad(4.3, 13.6, 5.2, 17.7)
     pos = pos.clone()
     # move one corner: two slanted edges
@@ -168,8 +191,8 @@ def test_antialias_gradient_matches_finite_differences():
     weights = torch.rand(1, H, W, 1, dtype=D64)
 
     def loss(p):
-        frags = rasterize(p, faces, (H, W))
-        return (antialias(frags.mask, frags, p, faces) * weights).sum()
+        frags = rasterize(p, faces, (H, W), backend=backend)
+        return (antialias(frags.mask, frags, p, faces, backend=backend) * weights).sum()
 
     p = pos.clone().requires_grad_(True)
     loss(p).backward()

@@ -3,6 +3,7 @@ differences, batching, shading modes, textures, empty views, and the nvdiffrast 
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import pytest
@@ -13,6 +14,15 @@ from textmesh4d.geometry.primitives import icosphere
 from textmesh4d.render import Cameras, RenderOutput, nvdiffrast_backend, render
 
 D64 = torch.float64
+BACKENDS = [
+    "torch",
+    pytest.param(
+        "numba",
+        marks=pytest.mark.skipif(
+            importlib.util.find_spec("numba") is None, reason="the compiled CPU path needs numba"
+        ),
+    ),
+]
 
 
 def sphere_area_px(radius: float, distance: float, focal: float) -> float:
@@ -20,15 +30,16 @@ def sphere_area_px(radius: float, distance: float, focal: float) -> float:
     return math.pi * (focal * math.tan(math.asin(radius / distance))) ** 2
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_sphere_area_and_its_radius_derivative_match_the_analytic_projection(dtype):
+def test_sphere_area_and_its_radius_derivative_match_the_analytic_projection(dtype, backend):
     v, f = icosphere(4)
     d, res = 2.2, (128, 128)
     cams = Cameras.orbit(torch.tensor([0.0, 35.0]), torch.tensor([0.0, 70.0]), d, 40.0, res).to(
         dtype=dtype
     )
     radius = torch.tensor(0.6, dtype=dtype, requires_grad=True)
-    out = render(v.to(dtype) * radius, f, cams)
+    out = render(v.to(dtype) * radius, f, cams, backend=backend)
     area = out.alpha.sum((1, 2, 3))
     focal = float(cams.focal[0, 1])
     expected = sphere_area_px(0.6, d, focal)
@@ -47,9 +58,10 @@ def _triangle_scene():
     return cams, verts, torch.tensor([[0, 1, 2]]), colors
 
 
-def test_image_gradient_wrt_vertices_matches_finite_differences_inside_and_at_silhouettes():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_image_gradient_wrt_vertices_matches_finite_differences_inside_and_at_silhouettes(backend):
     cams, verts, faces, colors = _triangle_scene()
-    out = render(verts, faces, cams, vertex_colors=colors, shading="lambert")
+    out = render(verts, faces, cams, vertex_colors=colors, shading="lambert", backend=backend)
     alpha = out.alpha[0, ..., 0]
     interior = (alpha == 1).nonzero()[len((alpha == 1).nonzero()) // 2]
     edge = ((alpha > 0.1) & (alpha < 0.9)).nonzero()
@@ -63,9 +75,8 @@ def test_image_gradient_wrt_vertices_matches_finite_differences_inside_and_at_si
     for r, c in pixels:
 
         def value(v, r=r, c=c):
-            return (
-                render(v, faces, cams, vertex_colors=colors, shading="lambert").rgb[0, r, c].sum()
-            )
+            out = render(v, faces, cams, vertex_colors=colors, shading="lambert", backend=backend)
+            return out.rgb[0, r, c].sum()
 
         v = verts.clone().requires_grad_(True)
         value(v).backward()
@@ -78,14 +89,18 @@ def test_image_gradient_wrt_vertices_matches_finite_differences_inside_and_at_si
                 assert float(v.grad[i, k]) == pytest.approx(float(fd), rel=1e-4, abs=1e-6)
 
 
-def test_image_gradient_wrt_texture_and_colors_matches_finite_differences():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_image_gradient_wrt_texture_and_colors_matches_finite_differences(backend):
     cams, verts, faces, colors = _triangle_scene()
     uvs = torch.tensor([[0.1, 0.1], [0.9, 0.2], [0.4, 0.9]], dtype=D64)
     tex = torch.rand(8, 8, 3, dtype=D64)
     weights = torch.rand(1, 20, 24, 3, dtype=D64)
 
     def loss(t):
-        return (render(verts, faces, cams, uvs=uvs, uv_faces=faces, texture=t).rgb * weights).sum()
+        return (
+            render(verts, faces, cams, uvs=uvs, uv_faces=faces, texture=t, backend=backend).rgb
+            * weights
+        ).sum()
 
     t = tex.clone().requires_grad_(True)
     loss(t).backward()
@@ -96,13 +111,13 @@ def test_image_gradient_wrt_texture_and_colors_matches_finite_differences():
         fd = (loss(tex + dt) - loss(tex - dt)) / 2e-6
         assert float(t.grad[idx]) == pytest.approx(float(fd), rel=1e-6, abs=1e-9)
     c = colors.clone().requires_grad_(True)
-    (render(verts, faces, cams, vertex_colors=c).rgb * weights).sum().backward()
+    (render(verts, faces, cams, vertex_colors=c, backend=backend).rgb * weights).sum().backward()
     dc = torch.zeros_like(colors)
     dc[1, 2] = 1e-6
     fd = (
         (
-            render(verts, faces, cams, vertex_colors=colors + dc).rgb
-            - render(verts, faces, cams, vertex_colors=colors - dc).rgb
+            render(verts, faces, cams, vertex_colors=colors + dc, backend=backend).rgb
+            - render(verts, faces, cams, vertex_colors=colors - dc, backend=backend).rgb
         )
         * weights
     ).sum() / 2e-6

@@ -1,5 +1,5 @@
-"""Rendering: cameras and a differentiable rasterizer (pure PyTorch; nvdiffrast when
-importable). Imports no guidance.
+"""Rendering: cameras and a differentiable rasterizer (PyTorch; compiled CPU kernels with
+numba and nvdiffrast on CUDA when importable). Imports no guidance.
 
 Public API::
 

@@ -1,4 +1,9 @@
-"""Differentiable triangle rasterization in pure PyTorch (nvdiffrast-style primitives).
+"""Differentiable triangle rasterization in PyTorch (nvdiffrast-style primitives).
+
+On float32/float64 CPU tensors the hot steps (visibility, barycentrics, interpolation, the
+silhouette search and blend of antialiasing, edge topology) run as compiled kernels from
+:mod:`.cpu_kernels` when numba imports (``backend="auto"``/``"numba"``); the PyTorch code
+here is the reference they match and the path for every other device (``"torch"``).
 
 Four pure functions, batched over B views:
 
@@ -33,9 +38,13 @@ How :func:`rasterize` works (no Python loop over faces or pixels):
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
+from types import ModuleType
+from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -43,6 +52,9 @@ from torch import Tensor
 from textmesh4d.errors import RenderError
 
 _LOW32 = 0xFFFFFFFF
+
+Backend = Literal["auto", "torch", "numba"]
+BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 
 
 @dataclass
@@ -303,6 +315,29 @@ def _zbuffer(
     return keys
 
 
+def cpu_kernels_for(x: Tensor, backend: Backend) -> ModuleType | None:
+    """The compiled CPU kernels (:mod:`.cpu_kernels`) when ``backend`` asks for them or
+    ``"auto"`` allows them for tensor x (float32/float64 on CPU, numba importable), else None."""
+    if backend not in BACKENDS:
+        raise RenderError(f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})")
+    if backend == "torch":
+        return None
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        if backend == "numba":
+            raise RenderError(
+                f"backend 'numba' needs float32/float64 CPU tensors, got {x.dtype} on {x.device}"
+            )
+        return None
+    try:
+        return importlib.import_module("textmesh4d.render.cpu_kernels")
+    except ImportError:
+        if backend == "numba":
+            raise RenderError(
+                "backend 'numba' needs the numba package (pip install numba)"
+            ) from None
+        return None
+
+
 def rasterize(
     pos: Tensor,
     faces: Tensor,
@@ -313,6 +348,7 @@ def rasterize(
     derivatives: bool = False,
     max_block: int = 16,
     chunk_elements: int = 1 << 22,
+    backend: Backend = "auto",
 ) -> Fragments:
     """Rasterize triangles given in clip space, for B views at once.
 
@@ -325,6 +361,11 @@ def rasterize(
     ``derivatives`` also computes the screen-space derivatives of the barycentrics (for
     mip-mapped texturing). ``max_block`` (pixels per side) and ``chunk_elements`` bound the
     work arrays; they change speed and memory, never the result.
+
+    ``backend`` picks the visibility pass: ``"numba"`` the compiled CPU kernel
+    (:func:`.cpu_kernels.zbuffer`, CPU tensors only), ``"torch"`` batched PyTorch (any
+    device), ``"auto"`` numba for float32/float64 CPU tensors when it imports, else torch.
+    Both give the same face ids bit for bit.
     """
     if pos.ndim == 2:
         pos = pos[None]
@@ -345,38 +386,58 @@ def rasterize(
     if not 1 <= max_block <= 256:
         raise RenderError(f"max_block must be in [1, 256], got {max_block}")
     hv_verts = _homogeneous_pixels(pos, (h, w)).reshape(-1, 3)  # (B·V,3), autograd on
-    with torch.no_grad():
-        hv_faces = (
-            hv_verts.reshape(b, n_verts, 3).index_select(1, faces.reshape(-1)).reshape(-1, 3, 3)
+    kernels = cpu_kernels_for(pos, backend)
+    if kernels is not None:
+        hv_np = hv_verts.detach().reshape(b, n_verts, 3).contiguous().numpy()
+        pixel, face = (
+            torch.from_numpy(a)
+            for a in kernels.zbuffer(
+                hv_np,
+                faces.numpy(),
+                np.array([h, w], dtype=np.int64),
+                np.array([near, far, 1.0 / far, 1.0 / near], dtype=hv_np.dtype),
+                np.array(_block_sizes(max_block), dtype=np.int64),
+            )
         )
-    keys = _zbuffer(hv_faces, b, n_faces, (h, w), near, far, max_block, chunk_elements)
-    del hv_faces
-    pixel = (keys >= 0).nonzero().squeeze(1)
-    face = _LOW32 - (keys.index_select(0, pixel) & _LOW32)
-    view = torch.div(pixel, h * w, rounding_mode="floor")
-    rem = pixel - view * (h * w)
-    row = torch.div(rem, w, rounding_mode="floor")
-    col = rem - row * w
+    else:
+        with torch.no_grad():
+            hv_faces = (
+                hv_verts.reshape(b, n_verts, 3).index_select(1, faces.reshape(-1)).reshape(-1, 3, 3)
+            )
+        keys = _zbuffer(hv_faces, b, n_faces, (h, w), near, far, max_block, chunk_elements)
+        del hv_faces
+        pixel = (keys >= 0).nonzero().squeeze(1)
+        face = _LOW32 - (keys.index_select(0, pixel) & _LOW32)
     # differentiable recomputation for the winning face only
-    corners = faces.index_select(0, face) + (view * n_verts)[:, None]
-    hg = hv_verts.index_select(0, corners.reshape(-1)).reshape(-1, 3, 3)  # (N,3,3)
-    pc, pr = col.to(pos.dtype) + 0.5, row.to(pos.dtype) + 0.5
-    d = _edge_values(hg, pc, pr)  # (N,3)
-    dsum = d.sum(-1, keepdim=True)
-    bary = d / dsum
-    view_depth = (bary * hg[..., 2]).sum(-1)
+    if kernels is not None:
+        bary, view_depth = kernels.Barycentrics.apply(
+            hv_verts.reshape(b, n_verts, 3), faces, face, pixel, (h, w)
+        )
+    if kernels is None or derivatives:
+        view = torch.div(pixel, h * w, rounding_mode="floor")
+        rem = pixel - view * (h * w)
+        row = torch.div(rem, w, rounding_mode="floor")
+        col = rem - row * w
+        corners = faces.index_select(0, face) + (view * n_verts)[:, None]
+        pc, pr = col.to(pos.dtype) + 0.5, row.to(pos.dtype) + 0.5
+    if kernels is None:
+        hg = hv_verts.index_select(0, corners.reshape(-1)).reshape(-1, 3, 3)  # (N,3,3)
+        d = _edge_values(hg, pc, pr)  # (N,3)
+        bary = d / d.sum(-1, keepdim=True)
+        view_depth = (bary * hg[..., 2]).sum(-1)
     bary_dc = bary_dr = None
     if derivatives:
         # screen derivatives: dD_i/dc = w_k·Y'_j − w_j·Y'_k, dD_i/dr = w_j·X'_k − w_k·X'_j
         with torch.no_grad():
-            hd = hg.detach()
+            hd = hv_verts.detach().index_select(0, corners.reshape(-1)).reshape(-1, 3, 3)
             cw = hd[..., 2]
             xs = hd[..., 0] - pc[:, None] * cw
             ys = hd[..., 1] - pr[:, None] * cw
             j, k = [1, 2, 0], [2, 0, 1]
             d_dc = cw[:, k] * ys[:, j] - cw[:, j] * ys[:, k]
             d_dr = cw[:, j] * xs[:, k] - cw[:, k] * xs[:, j]
-            bd, sd = bary.detach(), dsum.detach()
+            dsum = (xs[:, j] * ys[:, k] - ys[:, j] * xs[:, k]).sum(-1, keepdim=True)
+            bd, sd = bary.detach(), dsum
             bary_dc = (d_dc - bd * d_dc.sum(-1, keepdim=True)) / sd
             bary_dr = (d_dr - bd * d_dr.sum(-1, keepdim=True)) / sd
     return Fragments(pixel, face, bary, bary_dc, bary_dr, view_depth, b, (h, w))
@@ -393,13 +454,19 @@ def _per_view(attr: Tensor, batch: int, what: str) -> Tensor:
 
 
 def interpolate_fragments(
-    attr: Tensor, frags: Fragments, faces: Tensor, *, derivatives: bool = False
+    attr: Tensor,
+    frags: Fragments,
+    faces: Tensor,
+    *,
+    derivatives: bool = False,
+    backend: Backend = "auto",
 ) -> Tensor | tuple[Tensor, Tensor, Tensor]:
     """Per-fragment (N,C) values of attributes attr (V,C) or (B,V,C) indexed by faces (F,3).
 
     ``faces`` may be the mesh faces (vertex attributes) or per-corner indices into
     face-varying attributes (e.g. ``uv_faces``). With ``derivatives`` also returns the
     (N,C) screen-space derivatives per pixel step right and down (not differentiable).
+    ``backend`` as in :func:`rasterize` (the compiled kernels fuse gather and weighting).
     """
     attr = _per_view(attr, frags.batch, "attribute")
     faces = faces.long().to(attr.device)
@@ -408,26 +475,40 @@ def interpolate_fragments(
     n_attr = attr.shape[1]
     flat_index = (corner + (view * n_attr)[:, None]).reshape(-1)
     n_ch = attr.shape[-1]
+    if derivatives and (frags.bary_dc is None or frags.bary_dr is None):
+        raise RenderError(
+            "these fragments carry no screen derivatives: rasterize(..., derivatives=True)"
+        )
+    kernels = cpu_kernels_for(attr, backend)
+    if kernels is not None:
+        rows = attr.reshape(-1, n_ch)
+        index = flat_index.reshape(-1, 3)
+        value = kernels.interpolate_values(frags.bary.to(attr.dtype), rows, index)
+        if not derivatives:
+            return value
+        ddc, ddr = (
+            kernels.interpolate_values(d.to(attr.dtype), rows, index, differentiable=False)
+            for d in (frags.bary_dc, frags.bary_dr)
+        )
+        return value, ddc, ddr
     a = attr.reshape(-1, n_ch).index_select(0, flat_index).reshape(-1, 3, n_ch)  # (N,3,C)
     value = torch.bmm(frags.bary.to(a.dtype)[:, None, :], a).squeeze(1)
     if not derivatives:
         return value
-    if frags.bary_dc is None or frags.bary_dr is None:
-        raise RenderError(
-            "these fragments carry no screen derivatives: rasterize(..., derivatives=True)"
-        )
     a = a.detach()
     ddc = torch.bmm(frags.bary_dc.to(a.dtype)[:, None, :], a).squeeze(1)
     ddr = torch.bmm(frags.bary_dr.to(a.dtype)[:, None, :], a).squeeze(1)
     return value, ddc, ddr
 
 
-def interpolate(attr: Tensor, frags: Fragments, faces: Tensor, *, fill: float = 0.0) -> Tensor:
+def interpolate(
+    attr: Tensor, frags: Fragments, faces: Tensor, *, fill: float = 0.0, backend: Backend = "auto"
+) -> Tensor:
     """Dense (B,H,W,C) image of attributes attr (V,C) or (B,V,C) over faces (F,3); ``fill`` in the background.
 
     Differentiable w.r.t. ``attr`` and, through the barycentrics, the clip positions.
     """
-    return frags.scatter(interpolate_fragments(attr, frags, faces), fill)
+    return frags.scatter(interpolate_fragments(attr, frags, faces, backend=backend), fill)
 
 
 def _mip_pyramid(tex: Tensor, levels: int) -> list[Tensor]:
@@ -548,6 +629,7 @@ def antialias(
     *,
     topology: Tensor | None = None,
     max_walk: int = 32,
+    backend: Backend = "auto",
 ) -> Tensor:
     """Blend color (B,H,W,C) across silhouette edges with analytic coverage.
 
@@ -561,6 +643,9 @@ def antialias(
     gets (½ − t) of the far color. t depends on the edge's projected vertices, so the result
     is differentiable w.r.t. pos (B,V,4) (clip space) as well as color.
     ``topology`` (F,3) from :func:`edge_topology` may be passed to reuse it across calls.
+    ``backend`` as in :func:`rasterize`: the compiled kernels
+    (:func:`.cpu_kernels.silhouette_pairs`, :class:`.cpu_kernels.Antialias`) follow the same
+    rules pair by pair.
     """
     b, h, w, c = color.shape
     if (b, h, w) != (frags.batch, *frags.resolution):
@@ -570,7 +655,12 @@ def antialias(
     if pos.ndim == 2:
         pos = pos[None]
     faces = faces.long().to(color.device)
-    if topology is None:
+    kernels = cpu_kernels_for(color, backend)
+    if topology is None and kernels is not None and len(faces):
+        topology = torch.from_numpy(
+            kernels.edge_topology(faces.contiguous().numpy(), int(faces.max()) + 1)
+        )
+    elif topology is None:
         topology = edge_topology(faces)
     n_faces = faces.shape[0]
     face_id = frags.face_id.reshape(-1)
@@ -586,6 +676,18 @@ def antialias(
         -1, 2
     )
     proj_fixed = proj.detach()
+    if kernels is not None:
+        pairs = kernels.silhouette_pairs(
+            face_id.reshape(b, h, w).numpy(),
+            depth.reshape(b, h, w).numpy(),
+            proj_fixed.reshape(b, n_verts, 2).contiguous().numpy(),
+            cw.detach().contiguous().numpy(),
+            faces.contiguous().numpy(),
+            topology.long().contiguous().numpy(),
+            max_walk,
+        )
+        out = kernels.Antialias.apply(flat, proj, torch.from_numpy(pairs), (h, w))
+        return out.reshape(b, h, w, c)
     with torch.no_grad():
         pv = (
             proj_fixed.reshape(b, n_verts, 2)

@@ -1,8 +1,9 @@
 """The renderer facade: ``render(vertices, faces, cameras, ...)`` → :class:`RenderOutput`.
 
 Batched over B views; one mesh for all of them, or one per view (the frames of a 4D
-mesh, ``vertices`` (B,V,3)). The pure-PyTorch rasterizer (:mod:`.rasterizer`) runs on any
-device; on CUDA tensors the nvdiffrast backend is used when ``nvdiffrast.torch`` imports.
+mesh, ``vertices`` (B,V,3)). The rasterizer (:mod:`.rasterizer`) runs on any device in
+PyTorch, and on CPU tensors through compiled kernels (:mod:`.cpu_kernels`) when numba
+imports; on CUDA tensors the nvdiffrast backend is used when ``nvdiffrast.torch`` imports.
 Differentiable w.r.t. vertices (interior pixels through the barycentrics, silhouettes
 through :func:`~.rasterizer.antialias`), vertex colors and texture.
 """
@@ -19,7 +20,7 @@ from textmesh4d.errors import RenderError
 from textmesh4d.render import nvdiffrast_backend
 from textmesh4d.render import rasterizer as raster
 from textmesh4d.render.camera import Cameras
-from textmesh4d.render.rasterizer import Fragments, interpolate_fragments
+from textmesh4d.render.rasterizer import Backend, Fragments, interpolate_fragments
 from textmesh4d.render.shading import SHADING_MODES, lambert, normal_color, vertex_normals
 
 NEUTRAL_GRAY = 0.7
@@ -79,6 +80,7 @@ def render(
     light_direction: Tensor | Sequence[float] | None = None,
     ambient: float = 0.3,
     antialias: bool = True,
+    backend: Backend = "auto",
 ) -> RenderOutput:
     """Render a triangle mesh from B cameras.
 
@@ -94,6 +96,10 @@ def render(
     world-space direction light_direction (3,) or (B,3), pointing toward the light), or
     ``"normal"`` (world normals as (n + 1)/2). antialias: blend silhouette edges
     analytically (gives gradients w.r.t. silhouette vertex positions).
+
+    backend: ``"auto"`` uses nvdiffrast for CUDA tensors when it imports, the compiled CPU
+    kernels (numba) for CPU tensors when numba imports, and the PyTorch rasterizer
+    otherwise; ``"torch"`` or ``"numba"`` force our PyTorch or compiled CPU path.
     """
     if not isinstance(cameras, Cameras):
         raise RenderError(f"cameras must be a Cameras batch, got {type(cameras).__name__}")
@@ -113,12 +119,18 @@ def render(
     h, w = cams.resolution
 
     pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
-    use_nvdiffrast = nvdiffrast_backend.available(pos)
+    use_nvdiffrast = backend == "auto" and nvdiffrast_backend.available(pos)
     if use_nvdiffrast:
         frags = nvdiffrast_backend.rasterize(pos, faces, (h, w))
     else:
         frags = raster.rasterize(
-            pos, faces, (h, w), near=cams.near, far=cams.far, derivatives=texture is not None
+            pos,
+            faces,
+            (h, w),
+            near=cams.near,
+            far=cams.far,
+            derivatives=texture is not None,
+            backend=backend,
         )
     view = frags.view
 
@@ -134,12 +146,12 @@ def render(
         attrs.append(colors.to(verts.dtype))
     lead = max(a.shape[0] for a in attrs)
     values = interpolate_fragments(
-        torch.cat([a.expand(lead, -1, -1) for a in attrs], -1), frags, faces
+        torch.cat([a.expand(lead, -1, -1) for a in attrs], -1), frags, faces, backend=backend
     )
     normal = torch.nn.functional.normalize(values[:, 0:3], dim=-1, eps=1e-20)
     point = values[:, 3:6]
     if texture is not None:
-        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture)
+        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
     elif colors is not None:
         albedo = values[:, 6:9]
     else:
@@ -152,10 +164,11 @@ def render(
     elif shading == "normal":
         color = normal_color(normal)
     else:
-        to_eye = cams.eye.index_select(0, view) - point
+        # contiguous first: gathering rows of a strided view takes a slow path
+        to_eye = cams.eye.contiguous().index_select(0, view) - point
         if light_direction is None:
             # the camera's back axis: a light at the camera
-            to_light = cams.c2w[:, :3, 2].index_select(0, view)
+            to_light = cams.c2w[:, :3, 2].contiguous().index_select(0, view)
         else:
             ld = torch.as_tensor(light_direction, dtype=verts.dtype, device=verts.device)
             ld = torch.nn.functional.normalize(_per_view(ld, batch, "light_direction", 1), dim=-1)
@@ -163,18 +176,22 @@ def render(
         color = lambert(albedo, normal, to_light, to_eye, ambient)
 
     # rgb and alpha in one scatter over the background (alpha is binary before antialiasing)
-    ones = torch.ones_like(frags.view_depth)[:, None]
     bg = _background(background, verts, batch, (h, w))
-    image = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1).reshape(-1, 4)
-    image = image.index_put((frags.pixel,), torch.cat([color.to(verts.dtype), ones], -1)).reshape(
-        batch, h, w, 4
-    )
+    kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
+    if kernels is not None:
+        image = kernels.Composite.apply(color, frags.pixel, bg)
+    else:
+        ones = torch.ones_like(frags.view_depth)[:, None]
+        image = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1).reshape(-1, 4)
+        image = image.index_put(
+            (frags.pixel,), torch.cat([color.to(verts.dtype), ones], -1)
+        ).reshape(batch, h, w, 4)
     geometry = frags.scatter(torch.cat([normal, frags.view_depth[:, None]], -1))
     if antialias:
         if use_nvdiffrast:
             image = nvdiffrast_backend.antialias(image, frags, pos, faces)
         else:
-            image = raster.antialias(image, frags, pos, faces)
+            image = raster.antialias(image, frags, pos, faces, backend=backend)
     rgb, alpha = image[..., :3], image[..., 3:]
     if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
         # nothing visible: keep the images on the graph so backward() gives zero gradients
@@ -197,6 +214,7 @@ def _texture_albedo(
     uvs: Tensor | None,
     uv_faces: Tensor | None,
     tex: Tensor,
+    backend: Backend,
 ) -> Tensor:
     """(N,3) albedo per fragment looked up in the texture (trilinear, mip-mapped)."""
     if uvs is None:
@@ -216,5 +234,5 @@ def _texture_albedo(
         raise RenderError(
             f"uvs must be (T,2) covering every index of uv_faces, got {tuple(uvs.shape)}"
         )
-    uv, uv_dc, uv_dr = interpolate_fragments(uvs, frags, corner, derivatives=True)
+    uv, uv_dc, uv_dr = interpolate_fragments(uvs, frags, corner, derivatives=True, backend=backend)
     return raster.texture(tex, uv, frags.view, uv_dc=uv_dc, uv_dr=uv_dr)

@@ -1,0 +1,131 @@
+"""The compiled CPU path (numba) against the PyTorch reference path of the rasterizer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from textmesh4d.errors import RenderError
+from textmesh4d.geometry.primitives import grid, icosphere, torus, uv_sphere
+from textmesh4d.render.camera import Cameras
+from textmesh4d.render.rasterizer import antialias, edge_topology, interpolate, rasterize
+
+pytest.importorskip("numba", reason="the compiled CPU path needs numba")
+
+
+def _scenes():
+    """(name, clip positions (B,V,4), faces) of meshes that exercise the coverage rules."""
+    sphere_v, sphere_f = uv_sphere(17, 30, radius=0.8)
+    ico_v, ico_f = icosphere(3, 0.7)
+    torus_v, torus_f = torus(24, 12, 0.6, 0.25)
+    grid_v, grid_f = grid(13, 9, width=1.7, height=1.1)
+    orbit = Cameras.orbit(
+        torch.tensor([-20.0, 10.0, 60.0]), torch.tensor([0.0, 135.0, 250.0]), 2.2, 45.0, (37, 53)
+    )
+    # a camera inside the torus tube's ring plane, so faces straddle the eye plane and the
+    # near plane clips them per pixel
+    close = Cameras.look_at(
+        torch.tensor([[0.6, 0.0, 0.05]]), (0.0, 0.0, 0.0), fov_deg=100.0, resolution=(31, 40)
+    )
+    # the grid's vertex rows fall on pixel centers: many centers lie on shared edges
+    aligned = Cameras.look_at(
+        torch.tensor([[0.0, 0.0, 2.0]]), (0.0, 0.0, 0.0), fov_deg=50.0, resolution=(24, 32)
+    )
+    for name, v, f, cams in (
+        ("sphere", sphere_v, sphere_f, orbit),
+        ("icosphere", ico_v, ico_f, orbit),
+        ("torus", torus_v, torus_f, orbit),
+        ("torus-close", torus_v, torus_f, close),
+        ("grid", grid_v, grid_f, aligned),
+    ):
+        for dtype in (torch.float32, torch.float64):
+            c = cams.to(dtype=dtype)
+            yield f"{name}-{dtype}", c.transform_points(v.to(dtype).expand(len(c), -1, -1)), f, c
+
+
+@pytest.mark.parametrize("max_block", [16, 5])
+def test_numba_face_ids_equal_the_torch_path_bit_for_bit(max_block):
+    for name, pos, faces, cams in _scenes():
+        res = cams.resolution
+        kw = {"near": cams.near, "far": cams.far, "max_block": max_block}
+        ref = rasterize(pos, faces, res, backend="torch", **kw)
+        fast = rasterize(pos, faces, res, backend="numba", **kw)
+        assert (ref.face_id >= 0).any(), name
+        assert torch.equal(fast.face_id, ref.face_id), name
+        assert torch.equal(fast.bary, ref.bary) and torch.equal(fast.view_depth, ref.view_depth)
+
+
+def test_numba_antialias_and_interpolation_equal_the_torch_path_with_gradients():
+    g = torch.Generator().manual_seed(3)
+    blended = 0
+    for name, pos, faces, cams in _scenes():
+        if pos.dtype != torch.float64:
+            continue
+        res = cams.resolution
+        colors = torch.rand(pos.shape[1], 3, dtype=pos.dtype, generator=g)
+        weights = torch.rand(len(cams), *res, 4, dtype=pos.dtype, generator=g)
+        results = {}
+        for backend in ("torch", "numba"):
+            p = pos.clone().requires_grad_(True)
+            c = colors.clone().requires_grad_(True)
+            frags = rasterize(p, faces, res, near=cams.near, far=cams.far, backend=backend)
+            color = interpolate(c, frags, faces, backend=backend)
+            image = antialias(torch.cat([color, frags.mask], -1), frags, p, faces, backend=backend)
+            (image * weights).sum().backward()
+            results[backend] = (image.detach(), p.grad, c.grad)
+        for ref, fast in zip(results["torch"], results["numba"], strict=True):
+            torch.testing.assert_close(fast, ref, rtol=1e-9, atol=1e-10, msg=name)
+        blended += int((results["torch"][0][..., 3] % 1 != 0).sum())
+    assert blended > 100  # silhouettes were blended (the gradients reach their vertices)
+
+
+def test_backend_selection_errors_are_render_errors():
+    pos, faces = next(iter(_scenes()))[1:3]
+    with pytest.raises(RenderError, match="unknown backend"):
+        rasterize(pos, faces, (8, 8), backend="gpu")
+    with pytest.raises(RenderError, match="float32/float64 CPU"):
+        rasterize(pos.half(), faces, (8, 8), backend="numba")
+
+
+def test_numba_edge_topology_equals_the_torch_path():
+    from textmesh4d.render import cpu_kernels
+
+    meshes = [uv_sphere(17, 30), icosphere(2), torus(24, 12), grid(5, 4)]
+    # non-manifold: four faces on the edge (0, 1), two of them wound against the others
+    meshes.append((None, torch.tensor([[0, 1, 2], [1, 0, 3], [0, 1, 4], [1, 0, 5], [2, 1, 0]])))
+    for _, faces in meshes:
+        fast = cpu_kernels.edge_topology(faces.numpy(), int(faces.max()) + 1)
+        assert torch.equal(torch.from_numpy(fast), edge_topology(faces))
+
+
+def test_render_with_numba_equals_render_with_torch_including_gradients():
+    from textmesh4d.render import render
+
+    v, f = icosphere(3, 0.7)
+    cams = Cameras.orbit(
+        torch.tensor([0.0, 40.0]), torch.tensor([30.0, 200.0]), 2.4, 45.0, (29, 35)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(5)
+    colors = torch.rand(v.shape[0], 3, dtype=torch.float64, generator=g)
+    background = torch.rand(2, 29, 35, 3, dtype=torch.float64, generator=g)
+    weights = torch.rand(2, 29, 35, 3, dtype=torch.float64, generator=g)
+    results = {}
+    for backend in ("torch", "numba"):
+        verts = v.double().clone().requires_grad_(True)
+        col = colors.clone().requires_grad_(True)
+        bg = background.clone().requires_grad_(True)
+        out = render(
+            verts, f, cams, vertex_colors=col, background=bg, shading="lambert", backend=backend
+        )
+        ((out.rgb * weights).sum() + out.alpha.sum()).backward()
+        results[backend] = (
+            out.rgb,
+            out.alpha,
+            out.depth,
+            out.normal,
+            verts.grad,
+            col.grad,
+            bg.grad,
+        )
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
