@@ -24,15 +24,6 @@ from textmesh4d.static.neus import (
 from textmesh4d.static.stage import StaticStage, StaticStageConfig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # the rasterizer's numba kernels reset torch's thread count when their pool starts;
-    # keep these tests on the one thread the suite runs with
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(1)
-
-
 def test_hash_grid_dense_level_is_trilinear_interpolation_of_its_table():
     # one level small enough to be indexed densely: the encoding must equal trilinear
     # interpolation of the table laid out as a (res+1)³ grid (grid_sample, align_corners)

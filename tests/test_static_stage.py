@@ -14,15 +14,6 @@ from textmesh4d.static.refine import JacobianRefiner, render_color_field
 from textmesh4d.static.stage import StaticStage, StaticStageConfig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # the rasterizer's numba kernels reset torch's thread count when their pool starts;
-    # keep these tests on the one thread the suite runs with
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(1)
-
-
 def _sphere_targets(radius: float, res: int = 32) -> ReferenceGuidance:
     vertices, faces = icosphere(3, radius)
     cams = Cameras.orbit(

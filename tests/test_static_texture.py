@@ -18,15 +18,6 @@ from textmesh4d.static.texture import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # the rasterizer's numba kernels reset torch's thread count when their pool starts;
-    # keep these tests on the one thread the suite runs with
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(1)
-
-
 def field(p: torch.Tensor) -> torch.Tensor:
     """A smooth color field with different frequencies per channel, in [0, 1]."""
     return 0.5 + 0.5 * torch.sin(torch.stack([3 * p[:, 0] + 1, 4 * p[:, 1], 5 * p[:, 2] + 2], -1))

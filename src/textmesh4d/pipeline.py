@@ -139,9 +139,8 @@ class PipelineConfig:
     """Metrics."""
 
     threads: int = param(0, ge=0)
-    """CPU threads of torch (0: torch's default, read at the start). Re-applied at every step,
-    since native libraries may change the shared OpenMP setting; a fixed count is what makes
-    CPU runs repeat bit for bit."""
+    """CPU threads of torch for the run (0: torch's default, read at the start); a fixed count is
+    what makes CPU runs repeat bit for bit."""
 
     def check(self) -> None:
         if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
@@ -382,20 +381,9 @@ class _Run:
         return {"3d": self.guidance_3d, "2d": self.guidance_2d, "video": self.guidance_video}
 
     def start_threads(self) -> None:
-        """Fix the CPU thread count for the run, after the renderer's thread pool has started."""
-        from textmesh4d.render import render
-
-        # the rasterizer's compiled kernels start their OpenMP pool on first use, which resets
-        # the thread count torch reads: start it now, so that no step sees the count change
-        tri = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-        with torch.no_grad():
-            render(tri, torch.tensor([[0, 1, 2]]), _turntable(1, 8, torch.device("cpu")))
+        """Fix torch's CPU thread count for the run (restored by :meth:`execute`)."""
         self.threads = self.config.threads or self.threads_at_start
-        self.pin_threads()
-
-    def pin_threads(self) -> None:
-        if torch.get_num_threads() != self.threads:
-            torch.set_num_threads(self.threads)
+        torch.set_num_threads(self.threads)
 
     # ----------------------------------------------------------------- checkpoints
     def _tick(self) -> None:
@@ -474,7 +462,6 @@ class _Run:
 
     # ----------------------------------------------------------------- stages
     def static_hook(self, stage: StaticStage) -> None:
-        self.pin_threads()
         c = self.config.checkpoints
         if stage.phase in ("neus", "refine") and stage.step > 0:
             if c.preview_every and stage.step % c.preview_every == 0:
@@ -530,7 +517,6 @@ class _Run:
             leave=False,
         ) as bar:
             while self.dynamic_step < steps:
-                self.pin_threads()
                 record = self.dynamic.step(self.dynamic_step)
                 self.dynamic_history.append(record)
                 self.dynamic_step += 1
