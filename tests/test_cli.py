@@ -8,7 +8,7 @@ from textmesh4d.cli import main
 def test_help_lists_the_commands(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    for command in ("mesh-info", "convert", "view", "models"):
+    for command in ("mesh-info", "convert", "view", "demo", "fit", "models", "generate", "animate"):
         assert command in out
 
 

@@ -23,42 +23,462 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+
+@app.callback()
+def _root() -> None:
+    """Text-to-4D mesh generation: animated, textured triangle meshes from a prompt."""
+
+
 # --- mesh-info (geometry) ---
+
+
+@app.command("mesh-info")
+def mesh_info(
+    path: Annotated[Path, typer.Argument(help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF.")],
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print the summary as one JSON object.")
+    ] = False,
+) -> None:
+    """Load a mesh, validate and repair it, and print what was found."""
+    import json
+    import warnings
+
+    from textmesh4d.geometry.mesh import load_mesh, mesh_summary
+
+    with warnings.catch_warnings():
+        # the warnings are in the summary; printing them twice helps nobody
+        warnings.simplefilter("ignore")
+        summary = mesh_summary(load_mesh(path))
+    if json_output:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    fmt = lambda xs: "(" + ", ".join(f"{x:.6g}" for x in xs) + ")"  # noqa: E731
+    texture = "no" if summary["texture"] is None else "{}x{}".format(*summary["texture"])
+    rows = [
+        ("file", summary["source"]),
+        ("vertices", summary["vertices"]),
+        ("faces", summary["faces"]),
+        ("components", summary["components"]),
+        ("boundary loops", summary["boundary_loops"]),
+        ("non-manifold edges", summary["non_manifold_edges"]),
+        ("degenerate faces removed", summary["degenerate_faces_removed"]),
+        ("duplicate faces removed", summary["duplicate_faces_removed"]),
+        ("duplicate vertices merged", summary["duplicate_vertices_merged"]),
+        ("unreferenced vertices removed", summary["unreferenced_vertices_removed"]),
+        ("uvs", summary["uvs"] or "no"),
+        ("texture", texture),
+        ("vertex colors", "yes" if summary["vertex_colors"] else "no"),
+        ("bbox min", fmt(summary["bbox_min"])),
+        ("bbox max", fmt(summary["bbox_max"])),
+        ("bbox size", fmt(summary["bbox_size"])),
+    ]
+    rows += [("warning", w) for w in summary["warnings"]]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        typer.echo(f"{key + ':':<{width + 1}} {value}")
+
 
 # --- convert, view (export) ---
 
+
+@app.command("convert")
+def convert(
+    src: Annotated[
+        Path, typer.Argument(help="A .glb, a .usd/.usdc/.usda, or a folder of OBJ frames.")
+    ],
+    dst: Annotated[
+        Path,
+        typer.Argument(
+            help="Output: .glb, .usd/.usdc/.usda, .mp4/.gif (preview), .png (contact sheet), or a folder (OBJ frames)."
+        ),
+    ],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
+    fps: Annotated[
+        float | None,
+        typer.Option("--fps", help="Frame rate of the output (default: the source's)."),
+    ] = None,
+) -> None:
+    """Convert a 4D mesh between formats, chosen by the destination's extension."""
+    from textmesh4d.export.convert import convert_sequence
+
+    out = convert_sequence(src, dst, force=force, fps=fps)
+    typer.echo(f"wrote {out}")
+
+
+@app.command("view")
+def view(
+    path: Annotated[Path, typer.Argument(help="A .glb file, or a folder holding .glb files.")],
+    port: Annotated[int, typer.Option("--port", help="Port on 127.0.0.1 (0: any free port).")] = 0,
+    open_browser: Annotated[
+        bool, typer.Option("--open", help="Open the page in the default browser.")
+    ] = False,
+    viewer_dir: Annotated[
+        Path | None,
+        typer.Option("--viewer-dir", help="The viewer page's folder (default: the installed one)."),
+    ] = None,
+) -> None:
+    """Serve a local page that plays an animated GLB (only that folder is served); Ctrl-C stops it."""
+    import webbrowser
+
+    from textmesh4d.export.viewer_server import ViewerServer
+
+    with ViewerServer(path, port=port, viewer_dir=viewer_dir) as server:
+        typer.echo(f"viewer at {server.url} (Ctrl-C to stop)")
+        if open_browser:
+            webbrowser.open(server.url)
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            typer.echo("stopped")
+
+
 # --- demo, fit (dynamic) ---
 
+
+def _dynamic_overrides(cfg, steps, frames, resolution, seed, overrides):
+    """``cfg`` (DemoConfig or FitConfig) with the command's options and ``--set`` overrides applied."""
+    from textmesh4d.config import apply_overrides
+
+    items = [
+        f"stage.{k}={v}"
+        for k, v in (
+            ("steps", steps),
+            ("num_frames", frames),
+            ("resolution", resolution),
+            ("seed", seed),
+        )
+        if v is not None
+    ]
+    if seed is not None:
+        items.append(f"guidance.seed={seed}")
+    return apply_overrides(cfg, [*items, *(overrides or [])])
+
+
+def _set_threads(threads: int | None) -> None:
+    """Use ``threads`` CPU threads in torch (None: leave torch's default)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, threads))
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run directory (default: runs/demo-<date>-<time>).")
+    ] = None,
+    scene: Annotated[
+        str, typer.Option("--scene", help="Built-in scene: flag, tube or flapping.")
+    ] = "flag",
+    steps: Annotated[
+        int | None, typer.Option("--steps", help="Optimization steps (default 300).")
+    ] = None,
+    frames: Annotated[
+        int | None, typer.Option("--frames", help="Animation frames L (default 12).")
+    ] = None,
+    resolution: Annotated[
+        int | None,
+        typer.Option("--resolution", help="Training render size in pixels (default 64)."),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="Seed of camera draws, samples and noise.")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
+    ] = False,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set", help="Config override key=value, e.g. stage.lambda_gsr=0.01 (repeatable)."
+        ),
+    ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
+        ),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+) -> None:
+    """Fit a built-in scene's motion (a waving flag by default) from its rendered views, on the CPU."""
+    import time as _time
+
+    from textmesh4d.demo import DemoConfig, run_demo, viewing_hint
+
+    _set_threads(threads)
+    cfg = _dynamic_overrides(
+        DemoConfig(), steps, frames, resolution, seed, [f"scene={scene}", *(overrides or [])]
+    )
+    out = out or Path("runs") / _time.strftime("demo-%Y%m%d-%H%M%S")
+    job = run_demo(cfg, out, force=force, progress=not quiet)
+    typer.echo(viewing_hint(job))
+
+
+@app.command("fit")
+def fit(
+    mesh: Annotated[
+        Path, typer.Argument(help="The canonical mesh (OBJ, PLY, GLB...; textured is best).")
+    ],
+    reference_dir: Annotated[
+        Path,
+        typer.Argument(
+            help="Folder of view{v:02d}_frame{i:04d}.png images and cameras.json (docs/dynamic.md)."
+        ),
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run directory (default: runs/fit-<date>-<time>).")
+    ] = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", help="Optimization steps (default 300).")
+    ] = None,
+    resolution: Annotated[
+        int | None,
+        typer.Option("--resolution", help="Training render size in pixels (default 64)."),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="Seed of camera draws, samples and noise.")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
+    ] = False,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set", help="Config override key=value, e.g. stage.lr_jacobians=0.02 (repeatable)."
+        ),
+    ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
+        ),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+) -> None:
+    """Fit the motion of MESH to reference videos with known cameras (REFERENCE_DIR)."""
+    import time as _time
+
+    from textmesh4d.demo import FitConfig, run_fit, viewing_hint
+
+    _set_threads(threads)
+    cfg = _dynamic_overrides(FitConfig(), steps, None, resolution, seed, overrides)
+    out = out or Path("runs") / _time.strftime("fit-%Y%m%d-%H%M%S")
+    job = run_fit(mesh, reference_dir, cfg, out, force=force, progress=not quiet)
+    typer.echo(viewing_hint(job))
+
+
 # --- models, animate (guidance) ---
+models_app = typer.Typer(
+    help="Pretrained models of the priors: list, download, check (Hugging Face cache).",
+    no_args_is_help=True,
+)
+app.add_typer(models_app, name="models")
+
+
+def _model_targets(ids: list[str] | None, preset: str | None) -> list[tuple[str, str | None]]:
+    from textmesh4d.guidance.models import KNOWN_MODELS, find_spec
+    from textmesh4d.guidance.presets import get_preset, preset_models
+
+    if ids:
+        return [(i, spec.filename if (spec := find_spec(i)) else None) for i in ids]
+    if preset:
+        return preset_models(get_preset(preset))
+    return [(s.id, s.filename) for s in KNOWN_MODELS]
+
+
+@models_app.command("list")
+def models_list(
+    preset: Annotated[
+        str | None, typer.Option(help="Only the models of this preset (paper, cpu-tiny).")
+    ] = None,
+) -> None:
+    """Known models, what uses them, and whether they are in the local cache."""
+    from textmesh4d.guidance.models import check_model, find_spec, hub_cache_dir
+    from textmesh4d.guidance.presets import PRESETS, get_preset, preset_models
+
+    users = {name: preset_models(get_preset(name)) for name in PRESETS}
+    typer.echo(f"Hugging Face cache: {hub_cache_dir()}")
+    for source, filename in _model_targets(None, preset):
+        spec = find_spec(source)
+        status = check_model(source, filename)
+        used = [name for name, models in users.items() if (source, filename) in models]
+        mark = "cached " if status.available else "missing"
+        name = f"{source}/{filename}" if filename else source
+        size = f"~{spec.size_gb:.1f} GB" if spec else ""
+        typer.echo(
+            f"{mark}  {name}  {size}  [{', '.join(used) or 'optional'}]  {spec.purpose if spec else ''}"
+        )
+    if preset and not users.get(preset):
+        typer.echo(f"preset {preset} needs no downloaded models (tiny random priors)")
+
+
+@models_app.command("download")
+def models_download(
+    ids: Annotated[
+        list[str] | None, typer.Argument(help="Hub ids to fetch (default: the preset's models).")
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help="Fetch every model of this preset when no id is given.")
+    ] = "paper",
+) -> None:
+    """Fetch models into the Hugging Face cache (needs a network)."""
+    from textmesh4d.guidance.models import PIPELINE_PATTERNS, download_model, find_spec
+
+    for source, filename in _model_targets(ids, preset):
+        spec = find_spec(source)
+        patterns = spec.patterns if spec else PIPELINE_PATTERNS
+        typer.echo(f"downloading {source}{'/' + filename if filename else ''} ...")
+        path = download_model(source, filename, patterns)
+        typer.echo(f"  -> {path}")
+
+
+@models_app.command("check")
+def models_check(
+    ids: Annotated[
+        list[str] | None,
+        typer.Argument(help="Hub ids or local paths to check (default: the preset's)."),
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help="Check every model of this preset when no id is given.")
+    ] = "paper",
+) -> None:
+    """Check offline that models are usable; exit non-zero naming the first missing one."""
+    from textmesh4d.guidance.models import check_model, ensure_available
+
+    targets = _model_targets(ids, preset)
+    if not targets:
+        typer.echo(f"preset {preset} needs no downloaded models (tiny random priors)")
+    for source, filename in targets:
+        status = check_model(source, filename)
+        typer.echo(
+            f"{'ok     ' if status.available else 'missing'}  {source}{'/' + filename if filename else ''}  {status.location}"
+        )
+    ensure_available(targets)
+
 
 # --- generate (pipeline) ---
+
+
+def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet) -> None:
+    """Shared body of ``generate`` and ``animate``: a new run, or ``--resume`` of an old one."""
+    import re as _re
+    import time as _time
+
+    from textmesh4d.errors import ConfigError
+    from textmesh4d.pipeline import generate as _generate
+    from textmesh4d.pipeline import resolve_config
+    from textmesh4d.pipeline import resume as _resume
+
+    if resume is not None:
+        others = {"a prompt": prompt, "a mesh": mesh, "--out": out, "--seed": seed}
+        others |= {"--frames": frames, "--set": overrides or None, "--force": force or None}
+        others["--preset"] = None if preset == "paper" else preset
+        given = [name for name, value in others.items() if value is not None]
+        if given:
+            raise ConfigError(
+                f"--resume continues a run with its own config; do not also give {given[0]}"
+            )
+        result = _resume(resume, progress=not quiet)
+    else:
+        if not prompt:
+            raise ConfigError("give a prompt (or --resume RUN_DIR)")
+        cfg = resolve_config(
+            preset,
+            prompt=prompt,
+            seed=seed,
+            frames=frames,
+            from_mesh=mesh,
+            overrides=overrides or [],
+        )
+        if out is None:
+            slug = _re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
+            out = Path("runs") / f"{slug}-{_time.strftime('%Y%m%d-%H%M%S')}"
+        result = _generate(cfg, out, force=force, progress=not quiet)
+    typer.echo(f"run directory: {result.run_dir}")
+    for fmt, path in result.exports.items():
+        typer.echo(f"  {fmt:4s} {path}")
+
+
+_OUT = typer.Option("--out", help="Run directory (default: runs/<prompt>-<date>-<time>).")
+_PRESET = typer.Option(
+    "--preset",
+    help="paper (the method's models and settings; GPU) or cpu-tiny (tiny random priors).",
+)
+_SEED = typer.Option("--seed", help="Seed of every random draw (stages and priors).")
+_FRAMES = typer.Option("--frames", help="Animation frames L.")
+_SET = typer.Option(
+    "--set", help="Config override key=value, e.g. static.optim.steps=2000 (repeatable)."
+)
+_FORCE = typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
+_RESUME = typer.Option("--resume", help="Continue the run in RUN_DIR from its last checkpoint.")
+_QUIET = typer.Option("--quiet", help="No progress bars.")
+
+
+@app.command("generate")
+def generate(
+    prompt: Annotated[str | None, typer.Argument(help="The text prompt.")] = None,
+    out: Annotated[Path | None, _OUT] = None,
+    preset: Annotated[str, _PRESET] = "paper",
+    seed: Annotated[int | None, _SEED] = None,
+    frames: Annotated[int | None, _FRAMES] = None,
+    from_mesh: Annotated[
+        Path | None, typer.Option("--from-mesh", help="Skip the static stage: animate this mesh.")
+    ] = None,
+    overrides: Annotated[list[str] | None, _SET] = None,
+    force: Annotated[bool, _FORCE] = False,
+    resume: Annotated[Path | None, _RESUME] = None,
+    quiet: Annotated[bool, _QUIET] = False,
+) -> None:
+    """Text → animated textured mesh: static stage, dynamic stage, exports, in one run directory."""
+    _run_pipeline(prompt, from_mesh, out, preset, seed, frames, overrides, force, resume, quiet)
+
+
+@app.command("animate")
+def animate(
+    mesh: Annotated[
+        Path | None, typer.Argument(help="The mesh to animate (OBJ, GLB, PLY, ...).")
+    ] = None,
+    prompt: Annotated[str | None, typer.Argument(help="The motion, as a text prompt.")] = None,
+    out: Annotated[Path | None, _OUT] = None,
+    preset: Annotated[str, _PRESET] = "paper",
+    seed: Annotated[int | None, _SEED] = None,
+    frames: Annotated[int | None, _FRAMES] = None,
+    overrides: Annotated[list[str] | None, _SET] = None,
+    force: Annotated[bool, _FORCE] = False,
+    resume: Annotated[Path | None, _RESUME] = None,
+    quiet: Annotated[bool, _QUIET] = False,
+) -> None:
+    """Animate your own mesh with video score distillation (its texture, else vertex colors, else gray)."""
+    if resume is None and (mesh is None or not prompt):
+        from textmesh4d.errors import ConfigError
+
+        raise ConfigError('usage: textmesh4d animate MESH "prompt" (or --resume RUN_DIR)')
+    _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     try:
-        app(args=argv, standalone_mode=False)
+        result = app(args=argv, standalone_mode=False)
     except TextMesh4DError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except typer.Abort:
-        print("aborted", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:
+    except (typer.Abort, KeyboardInterrupt):
         print("interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        if isinstance(exc, click.exceptions.Exit):
-            return exc.exit_code
+    except typer.Exit as exc:
+        return int(getattr(exc, "exit_code", 0) or 0)
+    except Exception as exc:
+        # Usage errors of typer's bundled click (and of click itself) know how to print
+        # themselves and their exit code; anything else is a bug and keeps its traceback.
+        show, code = getattr(exc, "show", None), getattr(exc, "exit_code", None)
+        if callable(show) and isinstance(code, int):
+            show()
+            return code
         raise
-    return 0
+    # standalone_mode=False returns the exit code of --help and of typer.Exit
+    return result if isinstance(result, int) else 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
-
