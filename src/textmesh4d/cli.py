@@ -134,6 +134,27 @@ def view(
 
 # --- demo, fit (dynamic) ---
 
+# Options shared by the demo and fit jobs.
+StepsOption = Annotated[
+    int | None, typer.Option("--steps", help="Optimization steps (default 300).")
+]
+ResolutionOption = Annotated[
+    int | None, typer.Option("--resolution", help="Training render size in pixels (default 64).")
+]
+SeedOption = Annotated[
+    int | None, typer.Option("--seed", help="Seed of camera draws, samples and noise.")
+]
+ForceRunOption = Annotated[
+    bool, typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
+]
+ThreadsOption = Annotated[
+    int | None,
+    typer.Option(
+        "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
+    ),
+]
+QuietOption = Annotated[bool, typer.Option("--quiet", help="No progress bar.")]
+
 
 def _dynamic_overrides(cfg, steps, frames, resolution, seed, overrides):
     """``cfg`` (DemoConfig or FitConfig) with the command's options and ``--set`` overrides applied."""
@@ -170,35 +191,21 @@ def demo(
     scene: Annotated[
         str, typer.Option("--scene", help="Built-in scene: flag, tube or flapping.")
     ] = "flag",
-    steps: Annotated[
-        int | None, typer.Option("--steps", help="Optimization steps (default 300).")
-    ] = None,
+    steps: StepsOption = None,
     frames: Annotated[
         int | None, typer.Option("--frames", help="Animation frames L (default 12).")
     ] = None,
-    resolution: Annotated[
-        int | None,
-        typer.Option("--resolution", help="Training render size in pixels (default 64)."),
-    ] = None,
-    seed: Annotated[
-        int | None, typer.Option("--seed", help="Seed of camera draws, samples and noise.")
-    ] = None,
-    force: Annotated[
-        bool, typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
-    ] = False,
+    resolution: ResolutionOption = None,
+    seed: SeedOption = None,
+    force: ForceRunOption = False,
     overrides: Annotated[
         list[str] | None,
         typer.Option(
             "--set", help="Config override key=value, e.g. stage.lambda_gsr=0.01 (repeatable)."
         ),
     ] = None,
-    threads: Annotated[
-        int | None,
-        typer.Option(
-            "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
-        ),
-    ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    threads: ThreadsOption = None,
+    quiet: QuietOption = False,
 ) -> None:
     """Fit a built-in scene's motion (a waving flag by default) from its rendered views, on the CPU."""
     import time as _time
@@ -228,32 +235,18 @@ def fit(
     out: Annotated[
         Path | None, typer.Option("--out", help="Run directory (default: runs/fit-<date>-<time>).")
     ] = None,
-    steps: Annotated[
-        int | None, typer.Option("--steps", help="Optimization steps (default 300).")
-    ] = None,
-    resolution: Annotated[
-        int | None,
-        typer.Option("--resolution", help="Training render size in pixels (default 64)."),
-    ] = None,
-    seed: Annotated[
-        int | None, typer.Option("--seed", help="Seed of camera draws, samples and noise.")
-    ] = None,
-    force: Annotated[
-        bool, typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
-    ] = False,
+    steps: StepsOption = None,
+    resolution: ResolutionOption = None,
+    seed: SeedOption = None,
+    force: ForceRunOption = False,
     overrides: Annotated[
         list[str] | None,
         typer.Option(
             "--set", help="Config override key=value, e.g. stage.lr_jacobians=0.02 (repeatable)."
         ),
     ] = None,
-    threads: Annotated[
-        int | None,
-        typer.Option(
-            "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
-        ),
-    ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    threads: ThreadsOption = None,
+    quiet: QuietOption = False,
 ) -> None:
     """Fit the motion of MESH to reference videos with known cameras (REFERENCE_DIR)."""
     import time as _time

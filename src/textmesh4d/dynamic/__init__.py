@@ -10,7 +10,7 @@ Public API::
 
 from __future__ import annotations
 
-import importlib
+from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "DynamicStage": "stage",
@@ -24,11 +24,4 @@ _EXPORTS = {
     "apply_motion": "motions",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    # Lazy: importing the package does not load the renderer or the Poisson solver.
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

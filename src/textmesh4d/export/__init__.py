@@ -12,7 +12,7 @@ Public API::
 
 from __future__ import annotations
 
-import importlib
+from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "MeshSequence": "sequence",
@@ -35,11 +35,4 @@ _EXPORTS = {
     "serve": "viewer_server",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    # Lazy: importing textmesh4d.export loads no pxr, renderer or HTTP server until used.
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -12,22 +12,18 @@ Public API::
 
 from __future__ import annotations
 
-import importlib
+from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "Mesh": "mesh",
     "MeshReport": "mesh",
     "Normalization": "mesh",
     "load_mesh": "mesh",
+    "normalize_mesh": "mesh",
+    "save_obj": "mesh",
+    "mesh_summary": "mesh",
     "PoissonSolver": "poisson",
     "JacobianDeformationField": "jacobian_field",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    # Lazy: `import textmesh4d.geometry` stays cheap and sub-modules load on first use.
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

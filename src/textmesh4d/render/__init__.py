@@ -10,7 +10,7 @@ Public API::
 
 from __future__ import annotations
 
-import importlib
+from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "Cameras": "camera",
@@ -18,10 +18,4 @@ _EXPORTS = {
     "RenderOutput": "renderer",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -9,7 +9,7 @@ Public API::
 
 from __future__ import annotations
 
-import importlib
+from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "NeuS": "neus",
@@ -26,11 +26,4 @@ _EXPORTS = {
     "StaticResult": "stage",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    # Lazy: sub-modules load on first use.
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)
