@@ -129,3 +129,60 @@ def test_render_with_numba_equals_render_with_torch_including_gradients():
         )
     for ref, fast in zip(results["torch"], results["numba"], strict=True):
         torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+
+
+def _render_both(make_inputs, **kwargs):
+    """{backend: (images…, gradients…)} of render on both paths (float64, random image weights)."""
+    from textmesh4d.render import render
+
+    results = {}
+    for backend in ("torch", "numba"):
+        inputs = make_inputs()
+        out = render(**{**kwargs, **inputs}, backend=backend)
+        g = torch.Generator().manual_seed(11)
+        loss = sum(
+            (image * torch.rand(image.shape, dtype=image.dtype, generator=g)).sum()
+            for image in (out.rgb, out.alpha, out.normal, out.depth)
+        )
+        leaves = [t for t in inputs.values() if isinstance(t, torch.Tensor) and t.requires_grad]
+        grads = torch.autograd.grad(loss, leaves, allow_unused=True)  # normal shading: no albedo
+        grads = [
+            torch.zeros_like(t) if d is None else d for t, d in zip(leaves, grads, strict=True)
+        ]
+        results[backend] = (out.rgb, out.alpha, out.normal, out.depth, *grads)
+    return results
+
+
+@pytest.mark.parametrize("shading", ["albedo", "lambert", "normal"])
+@pytest.mark.parametrize("albedo", ["gray", "vertex", "texture"])
+def test_fused_shading_equals_the_torch_path_with_gradients(shading, albedo):
+    """The compiled Shade and GeometryImage kernels against the PyTorch facade: per-view
+    vertices (a 4D mesh), per-view colors or a texture, a light direction with gradient."""
+    v, f = uv_sphere(9, 16, radius=0.7)
+    cams = Cameras.orbit(
+        torch.tensor([10.0, -30.0]), torch.tensor([20.0, 160.0]), 2.3, 45.0, (23, 27)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(7)
+    wobble = 0.05 * torch.randn(2, *v.shape, dtype=torch.float64, generator=g)
+    colors = torch.rand(2, v.shape[0], 3, dtype=torch.float64, generator=g)
+    uvs = torch.rand(v.shape[0], 2, dtype=torch.float64, generator=g)
+    tex = torch.rand(16, 16, 3, dtype=torch.float64, generator=g)
+    light = torch.tensor([[0.3, 1.0, 0.5], [-1.0, 0.2, 0.4]], dtype=torch.float64)
+
+    def make_inputs():
+        inputs = {"vertices": (v.double() + wobble).requires_grad_(True)}
+        if shading == "lambert":
+            inputs["light_direction"] = light.clone().requires_grad_(True)
+        if albedo == "vertex":
+            inputs["vertex_colors"] = colors.clone().requires_grad_(True)
+        elif albedo == "texture":
+            inputs["uvs"] = uvs
+            inputs["texture"] = tex.clone().requires_grad_(True)
+        return inputs
+
+    results = _render_both(make_inputs, faces=f, cameras=cams, shading=shading, ambient=0.25)
+    assert (results["torch"][1] > 0).any()
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    if shading == "lambert":  # the light's gradient arrives and is not trivially zero
+        assert results["torch"][5].abs().max() > 1e-6

@@ -10,7 +10,10 @@ for float32/float64 CPU tensors; the PyTorch code in :mod:`.rasterizer` is the r
 - :func:`edge_topology`, :func:`silhouette_pairs`, :class:`Antialias` — the face across each
   edge, the pixel pairs and silhouette edges of ``antialias``, and its analytic blend with a
   compiled backward.
+- :class:`Shade` — the facade's interpolation of normals and albedo, normalization and
+  shading per fragment in one pass, with a compiled backward.
 - :class:`Composite` — fragments over the background with an alpha channel.
+- :class:`GeometryImage` — the dense normal and depth images of the fragments.
 
 :func:`zbuffer` follows exactly the coverage and depth rules of the PyTorch path
 (``rasterizer._zbuffer``), evaluated in the same floating-point operations in the same
@@ -766,3 +769,308 @@ class Composite(torch.autograd.Function):
         grad_bg = g.new_empty((b * h * w, n_ch) if want_bg else (0, n_ch))
         _composite_backward(pixel.numpy(), g.numpy(), grad_color.numpy(), grad_bg.numpy())
         return grad_color, None, grad_bg.reshape(b, h, w, n_ch) if want_bg else None
+
+
+SHADE_MODES = {"albedo": 0, "lambert": 1, "normal": 2}
+"""Shading mode codes of :class:`Shade`."""
+
+
+@njit(cache=True)
+def _lerp(table, t, k0, k1, k2, b0, b1, b2, ch):
+    """Channel ch of table (B|1,V,3), view t, interpolated over the vertices k0, k1, k2."""
+    return b0 * table[t, k0, ch] + b1 * table[t, k1, ch] + b2 * table[t, k2, ch]
+
+
+@njit(cache=True)
+def _shade_forward(
+    bary,
+    faces,
+    face,
+    pixel,
+    hw,
+    normals,
+    colors,
+    albedo,
+    points,
+    eye,
+    light,
+    consts,
+    out_color,
+    out_normal,
+):
+    """Shade fragments: interpolated unit normals out_normal (N,3) and colors out_color (N,3).
+
+    bary (N,3); faces (F,3) int64; face, pixel (N,) int64 visible face and flat pixel index
+    (b·hw + …) of each fragment; hw: pixels per view; normals, points (B|1,V,3)
+    vertex normals and positions; colors (B|1,V,3) vertex colors, or (0,V,3) to take albedo
+    (N,3) per fragment, or both empty for the constant albedo consts[1]; eye (B,3); light
+    (B|1,3) unit directions toward the light; consts: mode (:data:`SHADE_MODES`), gray,
+    ambient. As the PyTorch path: ``normalize(Σ b·n, eps=1e-20)``, then shading.lambert
+    (two-sided: flipped when facing away from the eye) or normal_color.
+    """
+    mode, gray, ambient = int(consts[0]), consts[1], consts[2]
+    dt = bary.dtype.type
+    eps, half, one, zero = dt(1e-20), dt(0.5), dt(1.0), dt(0.0)
+    for n in range(bary.shape[0]):
+        v = pixel[n] // hw
+        k0, k1, k2 = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
+        b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
+        tn = v if normals.shape[0] > 1 else 0
+        x = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 0)
+        y = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 1)
+        z = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 2)
+        m = max(math.sqrt(x * x + y * y + z * z), eps)
+        nx, ny, nz = x / m, y / m, z / m
+        out_normal[n, 0], out_normal[n, 1], out_normal[n, 2] = nx, ny, nz
+        if colors.shape[0] > 0:
+            tc = v if colors.shape[0] > 1 else 0
+            ar = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 0)
+            ag = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 1)
+            ab = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 2)
+        elif albedo.shape[0] > 0:
+            ar, ag, ab = albedo[n, 0], albedo[n, 1], albedo[n, 2]
+        else:
+            ar = ag = ab = gray
+        if mode == 0:
+            out_color[n, 0], out_color[n, 1], out_color[n, 2] = ar, ag, ab
+        elif mode == 2:
+            out_color[n, 0], out_color[n, 1] = nx * half + half, ny * half + half
+            out_color[n, 2] = nz * half + half
+        else:
+            s = _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz)
+            tl = v if light.shape[0] > 1 else 0
+            d = s * (nx * light[tl, 0] + ny * light[tl, 1] + nz * light[tl, 2])
+            scale = ambient + (one - ambient) * max(d, zero)
+            out_color[n, 0], out_color[n, 1], out_color[n, 2] = ar * scale, ag * scale, ab * scale
+
+
+@njit(cache=True)
+def _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz):
+    """+1, or −1 where the unit normal (nx, ny, nz) of fragment n points away from the eye."""
+    b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
+    tp = v if points.shape[0] > 1 else 0
+    ex = eye[v, 0] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 0)
+    ey = eye[v, 1] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 1)
+    ez = eye[v, 2] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 2)
+    return bary.dtype.type(-1.0 if nx * ex + ny * ey + nz * ez < 0 else 1.0)
+
+
+@njit(cache=True)
+def _shade_backward(
+    bary,
+    faces,
+    face,
+    pixel,
+    hw,
+    normals,
+    colors,
+    albedo,
+    points,
+    eye,
+    light,
+    consts,
+    grad_color,
+    grad_normal,
+    grad_bary,
+    grad_normals,
+    grad_colors,
+    grad_albedo,
+    grad_light,
+):
+    """Gradients of :func:`_shade_forward` for grad_color (N,3) and grad_normal (N,3) (0 rows:
+    zero): grad_bary (N,3)
+    and grad_albedo (N,3) written, grad_normals, grad_colors (like their inputs) and
+    grad_light (like light) accumulated into; any of the last four may have 0 rows."""
+    mode, ambient = int(consts[0]), consts[2]
+    dt = bary.dtype.type
+    eps = dt(1e-20)
+    want_n, want_c = grad_normals.shape[0] > 0, grad_colors.shape[0] > 0
+    want_a, want_l = grad_albedo.shape[0] > 0, grad_light.shape[0] > 0
+    for n in range(bary.shape[0]):
+        v = pixel[n] // hw
+        k0, k1, k2 = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
+        b = (bary[n, 0], bary[n, 1], bary[n, 2])
+        rn = v if normals.shape[0] > 1 else 0
+        x = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 0)
+        y = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 1)
+        z = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 2)
+        length = math.sqrt(x * x + y * y + z * z)
+        m = max(length, eps)
+        nx, ny, nz = x / m, y / m, z / m
+        if grad_normal.shape[0] > 0:
+            gnx, gny, gnz = grad_normal[n, 0], grad_normal[n, 1], grad_normal[n, 2]
+        else:
+            gnx = gny = gnz = dt(0.0)
+        ga = (dt(0.0), dt(0.0), dt(0.0))
+        if mode == 0:
+            ga = (grad_color[n, 0], grad_color[n, 1], grad_color[n, 2])
+        elif mode == 2:
+            gnx += dt(0.5) * grad_color[n, 0]
+            gny += dt(0.5) * grad_color[n, 1]
+            gnz += dt(0.5) * grad_color[n, 2]
+        else:
+            if colors.shape[0] > 0:
+                rc = v if colors.shape[0] > 1 else 0
+                a = (
+                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 0),
+                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 1),
+                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 2),
+                )
+            elif albedo.shape[0] > 0:
+                a = (albedo[n, 0], albedo[n, 1], albedo[n, 2])
+            else:
+                a = (consts[1], consts[1], consts[1])
+            s = _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz)
+            rl = v if light.shape[0] > 1 else 0
+            lx, ly, lz = light[rl, 0], light[rl, 1], light[rl, 2]
+            d = s * (nx * lx + ny * ly + nz * lz)
+            scale = ambient + (dt(1.0) - ambient) * max(d, dt(0.0))
+            gc = (grad_color[n, 0], grad_color[n, 1], grad_color[n, 2])
+            ga = (gc[0] * scale, gc[1] * scale, gc[2] * scale)
+            if d >= 0:  # clamp_min passes the gradient at its bound, as PyTorch's
+                g_d = (gc[0] * a[0] + gc[1] * a[1] + gc[2] * a[2]) * (dt(1.0) - ambient) * s
+                gnx += g_d * lx
+                gny += g_d * ly
+                gnz += g_d * lz
+                if want_l:
+                    grad_light[rl, 0] += g_d * nx
+                    grad_light[rl, 1] += g_d * ny
+                    grad_light[rl, 2] += g_d * nz
+        # n = x / max(|x|, eps)
+        if length >= eps:
+            dot = nx * gnx + ny * gny + nz * gnz
+            gx, gy, gz = (gnx - nx * dot) / m, (gny - ny * dot) / m, (gnz - nz * dot) / m
+        else:
+            gx, gy, gz = gnx / m, gny / m, gnz / m
+        if want_a:
+            grad_albedo[n, 0], grad_albedo[n, 1], grad_albedo[n, 2] = ga[0], ga[1], ga[2]
+        rc = v if colors.shape[0] > 1 else 0
+        for k in range(3):
+            row = k0 if k == 0 else (k1 if k == 1 else k2)
+            acc = normals[rn, row, 0] * gx + normals[rn, row, 1] * gy + normals[rn, row, 2] * gz
+            if want_n:
+                grad_normals[rn, row, 0] += b[k] * gx
+                grad_normals[rn, row, 1] += b[k] * gy
+                grad_normals[rn, row, 2] += b[k] * gz
+            if colors.shape[0] > 0:
+                acc += colors[rc, row, 0] * ga[0] + colors[rc, row, 1] * ga[1]
+                acc += colors[rc, row, 2] * ga[2]
+                if want_c:
+                    grad_colors[rc, row, 0] += b[k] * ga[0]
+                    grad_colors[rc, row, 1] += b[k] * ga[1]
+                    grad_colors[rc, row, 2] += b[k] * ga[2]
+            grad_bary[n, k] = acc
+
+
+class Shade(torch.autograd.Function):
+    """Interpolation of normals and albedo, normalization and shading of fragments in one
+    compiled pass (CPU), as the facade's PyTorch path computes them.
+
+    ``Shade.apply(bary, normals, colors, albedo, points, light, faces, face, pixel, eye,
+    consts, hw)`` with bary (N,3), normals (B|1,V,3), colors (B|1,V,3) or (0,V,3), albedo
+    (N,3) or (0,3), light (B|1,3) (autograd on these five), points (B|1,V,3) and eye (B,3)
+    (only for the facing test: no gradient), faces (F,3), face and pixel (N,) long, consts
+    (3,) float64: mode, gray, ambient, and hw the pixels per view (see
+    :func:`_shade_forward`) → color (N,3), unit normal (N,3).
+    """
+
+    @staticmethod
+    def forward(
+        ctx, bary, normals, colors, albedo, points, light, faces, face, pixel, eye, consts, hw
+    ):
+        dt = bary.dtype
+        tables = [
+            t.detach().contiguous().to(dt)
+            for t in (bary, normals, colors, albedo, points, eye, light, consts)
+        ]
+        index = [t.contiguous() for t in (faces, face, pixel)]
+        color = bary.new_empty((bary.shape[0], 3))
+        normal = bary.new_empty((bary.shape[0], 3))
+        arrays = [t.numpy() for t in tables]
+        _shade_forward(
+            arrays[0],
+            *(t.numpy() for t in index),
+            hw,
+            *arrays[1:],
+            color.numpy(),
+            normal.numpy(),
+        )
+        ctx.save_for_backward(*tables, *index)
+        ctx.hw = hw
+        return color, normal
+
+    @staticmethod
+    def backward(ctx, grad_color, grad_normal):
+        bary, *tables, faces, face, pixel = ctx.saved_tensors
+        normals, colors, albedo, light = tables[0], tables[1], tables[2], tables[5]
+        dt = bary.dtype
+        g_c = torch.zeros_like(bary) if grad_color is None else grad_color.contiguous().to(dt)
+        # no normal image gradient: 0 rows, not a zero-filled (N,3)
+        g_n = bary.new_empty((0, 3)) if grad_normal is None else grad_normal.contiguous().to(dt)
+        need = ctx.needs_input_grad
+        grad_bary = torch.empty_like(bary)
+        grads = [
+            torch.zeros_like(t) if need[i] else t.new_empty((0, *t.shape[1:]))
+            for i, t in ((1, normals), (2, colors), (3, albedo), (5, light))
+        ]
+        _shade_backward(
+            bary.numpy(),
+            faces.numpy(),
+            face.numpy(),
+            pixel.numpy(),
+            ctx.hw,
+            *(t.numpy() for t in tables),
+            g_c.numpy(),
+            g_n.numpy(),
+            grad_bary.numpy(),
+            *(g.numpy() for g in grads),
+        )
+        out = [g if need[i] else None for i, g in zip((1, 2, 3, 5), grads, strict=True)]
+        return grad_bary, out[0], out[1], out[2], None, out[3], *([None] * 6)
+
+
+@njit(cache=True)
+def _geometry_forward(normal, depth, pixel, out):
+    """out (P,4), zero-filled: the normals (N,3) and depths (N,) of fragments at pixel (N,)."""
+    for n in range(pixel.shape[0]):
+        p = pixel[n]
+        out[p, 0], out[p, 1], out[p, 2] = normal[n, 0], normal[n, 1], normal[n, 2]
+        out[p, 3] = depth[n]
+
+
+@njit(cache=True)
+def _geometry_backward(pixel, grad_out, grad_normal, grad_depth):
+    """Gradients of :func:`_geometry_forward`: the rows of grad_out (P,4) at the fragments."""
+    for n in range(pixel.shape[0]):
+        p = pixel[n]
+        grad_normal[n, 0], grad_normal[n, 1] = grad_out[p, 0], grad_out[p, 1]
+        grad_normal[n, 2], grad_depth[n] = grad_out[p, 2], grad_out[p, 3]
+
+
+class GeometryImage(torch.autograd.Function):
+    """Dense normal and depth images of fragments in one pass (CPU).
+
+    ``GeometryImage.apply(normal, depth, pixel, shape)`` with normal (N,3), depth (N,),
+    pixel (N,) long flat pixel indices, shape (B, H, W) → (B,H,W,4): normal, then depth,
+    0 where no fragment is. Differentiable w.r.t. normal and depth.
+    """
+
+    @staticmethod
+    def forward(ctx, normal: Tensor, depth: Tensor, pixel: Tensor, shape: tuple[int, int, int]):
+        n = normal.detach().contiguous()
+        out = n.new_zeros((shape[0] * shape[1] * shape[2], 4))
+        _geometry_forward(
+            n.numpy(), depth.detach().contiguous().to(n.dtype).numpy(), pixel.numpy(), out.numpy()
+        )
+        ctx.save_for_backward(pixel)
+        ctx.shape = shape
+        return out.reshape(*shape, 4)
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        (pixel,) = ctx.saved_tensors
+        g = grad_out.reshape(-1, 4).contiguous()
+        grad_normal = g.new_empty((pixel.shape[0], 3))
+        grad_depth = g.new_empty(pixel.shape[0])
+        _geometry_backward(pixel.numpy(), g.numpy(), grad_normal.numpy(), grad_depth.numpy())
+        return grad_normal, grad_depth, None, None

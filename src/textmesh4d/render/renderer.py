@@ -132,10 +132,9 @@ def render(
             derivatives=texture is not None,
             backend=backend,
         )
-    view = frags.view
 
-    # one gather for every per-vertex attribute: normals, positions, colors
-    attrs = [vertex_normals(verts, faces), verts]
+    kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
+    normals = vertex_normals(verts, faces)
     colors = None
     if texture is None and vertex_colors is not None:
         colors = _per_view(
@@ -143,50 +142,58 @@ def render(
         )
         if colors.shape[1:] != (verts.shape[1], 3):
             raise RenderError(f"vertex_colors must be (V,3) or (B,V,3), got {tuple(colors.shape)}")
-        attrs.append(colors.to(verts.dtype))
-    lead = max(a.shape[0] for a in attrs)
-    values = interpolate_fragments(
-        torch.cat([a.expand(lead, -1, -1) for a in attrs], -1), frags, faces, backend=backend
-    )
-    normal = torch.nn.functional.normalize(values[:, 0:3], dim=-1, eps=1e-20)
-    point = values[:, 3:6]
+        colors = colors.to(verts.dtype)
+    albedo = None
     if texture is not None:
         albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
-    elif colors is not None:
-        albedo = values[:, 6:9]
-    else:
-        albedo = torch.full(
-            (len(frags.pixel), 3), NEUTRAL_GRAY, dtype=verts.dtype, device=verts.device
-        )
-
-    if shading == "albedo":
-        color = albedo
-    elif shading == "normal":
-        color = normal_color(normal)
-    else:
-        # contiguous first: gathering rows of a strided view takes a slow path
-        to_eye = cams.eye.contiguous().index_select(0, view) - point
+    to_light = None
+    if shading == "lambert":
+        if not 0.0 <= ambient <= 1.0:
+            raise RenderError(f"ambient must be in [0, 1], got {ambient}")
         if light_direction is None:
             # the camera's back axis: a light at the camera
-            to_light = cams.c2w[:, :3, 2].contiguous().index_select(0, view)
+            to_light = cams.c2w[:, :3, 2].contiguous()
         else:
             ld = torch.as_tensor(light_direction, dtype=verts.dtype, device=verts.device)
-            ld = torch.nn.functional.normalize(_per_view(ld, batch, "light_direction", 1), dim=-1)
-            to_light = ld.index_select(0, view) if ld.shape[0] > 1 else ld.expand(len(view), 3)
-        color = lambert(albedo, normal, to_light, to_eye, ambient)
+            to_light = torch.nn.functional.normalize(
+                _per_view(ld, batch, "light_direction", 1), dim=-1
+            )
+    if kernels is not None:
+        # interpolation, normalization and shading fused per fragment
+        empty = verts.new_empty((0, verts.shape[1], 3))
+        color, normal = kernels.Shade.apply(
+            frags.bary,
+            normals,
+            empty if colors is None else colors,
+            verts.new_empty((0, 3)) if albedo is None else albedo,
+            verts,
+            verts.new_zeros((1, 3)) if to_light is None else to_light,
+            faces,
+            frags.face,
+            frags.pixel,
+            cams.eye,
+            torch.tensor(
+                [kernels.SHADE_MODES[shading], NEUTRAL_GRAY, ambient], dtype=torch.float64
+            ),
+            h * w,
+        )
+    else:
+        color, normal = _shade_fragments(
+            frags, faces, verts, normals, colors, albedo, cams, to_light, shading, ambient, backend
+        )
 
     # rgb and alpha in one scatter over the background (alpha is binary before antialiasing)
     bg = _background(background, verts, batch, (h, w))
-    kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
     if kernels is not None:
         image = kernels.Composite.apply(color, frags.pixel, bg)
+        geometry = kernels.GeometryImage.apply(normal, frags.view_depth, frags.pixel, (batch, h, w))
     else:
         ones = torch.ones_like(frags.view_depth)[:, None]
         image = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1).reshape(-1, 4)
         image = image.index_put(
             (frags.pixel,), torch.cat([color.to(verts.dtype), ones], -1)
         ).reshape(batch, h, w, 4)
-    geometry = frags.scatter(torch.cat([normal, frags.view_depth[:, None]], -1))
+        geometry = frags.scatter(torch.cat([normal, frags.view_depth[:, None]], -1))
     if antialias:
         if use_nvdiffrast:
             image = nvdiffrast_backend.antialias(image, frags, pos, faces)
@@ -204,6 +211,52 @@ def render(
         depth=geometry[..., 3:],
         face_id=frags.face_id,
     )
+
+
+def _shade_fragments(
+    frags: Fragments,
+    faces: Tensor,
+    verts: Tensor,
+    normals: Tensor,
+    colors: Tensor | None,
+    albedo: Tensor | None,
+    cams: Cameras,
+    to_light: Tensor | None,
+    shading: str,
+    ambient: float,
+    backend: Backend,
+) -> tuple[Tensor, Tensor]:
+    """(color (N,3), unit normal (N,3)) per fragment in PyTorch (the reference path).
+
+    normals, verts: (B|1,V,3); colors (B|1,V,3) vertex colors or None; albedo (N,3) per
+    fragment (texture) or None; to_light (B|1,3) unit directions toward the light (lambert).
+    """
+    view = frags.view
+    # one gather for every per-vertex attribute: normals, positions, colors
+    attrs = [normals, verts] + ([] if colors is None else [colors])
+    lead = max(a.shape[0] for a in attrs)
+    values = interpolate_fragments(
+        torch.cat([a.expand(lead, -1, -1) for a in attrs], -1), frags, faces, backend=backend
+    )
+    normal = torch.nn.functional.normalize(values[:, 0:3], dim=-1, eps=1e-20)
+    point = values[:, 3:6]
+    if albedo is None:
+        if colors is not None:
+            albedo = values[:, 6:9]
+        else:
+            albedo = torch.full(
+                (len(frags.pixel), 3), NEUTRAL_GRAY, dtype=verts.dtype, device=verts.device
+            )
+    if shading == "albedo":
+        return albedo, normal
+    if shading == "normal":
+        return normal_color(normal), normal
+    # contiguous first: gathering rows of a strided view takes a slow path
+    to_eye = cams.eye.contiguous().index_select(0, view) - point
+    light = (
+        to_light.index_select(0, view) if to_light.shape[0] > 1 else to_light.expand(len(view), 3)
+    )
+    return lambert(albedo, normal, light, to_eye, ambient), normal
 
 
 def _texture_albedo(
