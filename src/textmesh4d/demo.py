@@ -142,7 +142,7 @@ def run_demo(
         save_obj(mesh, run.path_for("canonical.obj"), force=force)
         stage_cfg = dataclasses.replace(cfg, background=config.guidance.background)
         result = DynamicStage(mesh, guidance, stage_cfg).run(progress=progress)
-        outputs = _export(run, mesh, result.frames, config.export, force)
+        outputs = _export(run, mesh, result.frames, config.export, force, progress)
         metrics_cfg = MetricsConfig(num_samples=config.metric_samples)
         fitted = sequence_metrics(
             result.frames, mesh.vertices, mesh.faces, scene.gt_frames, config=metrics_cfg
@@ -207,7 +207,7 @@ def run_fit(
             guidance.num_frames,
         )
         result = DynamicStage(mesh, guidance, stage_cfg).run(progress=progress)
-        outputs = _export(run, mesh, result.frames, config.export, force)
+        outputs = _export(run, mesh, result.frames, config.export, force, progress)
         metrics_cfg = MetricsConfig(num_samples=config.metric_samples)
         geometry = sequence_metrics(result.frames, mesh.vertices, mesh.faces, config=metrics_cfg)
         metrics = {
@@ -264,7 +264,12 @@ def _summary(
 
 
 def _export(
-    run: RunDirectory, mesh: Mesh, frames: torch.Tensor, settings: ExportSettings, force: bool
+    run: RunDirectory,
+    mesh: Mesh,
+    frames: torch.Tensor,
+    settings: ExportSettings,
+    force: bool,
+    progress: bool = True,
 ) -> dict[str, Path]:
     """Write the animation (and previews); OBJ frames alone when the exporters cannot load."""
     try:
@@ -273,7 +278,7 @@ def _export(
         warnings.warn(f"exporters unavailable ({exc}); writing OBJ frames only", stacklevel=2)
         return {"obj": _write_obj_frames(run, mesh, frames, force)}
     sequence = MeshSequence(mesh, frames, fps=settings.fps)
-    preview = PreviewConfig(resolution=settings.preview_resolution)
+    preview = PreviewConfig(resolution=settings.preview_resolution, progress=progress)
     assets = [f for f in settings.formats if f in ("glb", "usd", "obj", "png")]
     videos = [f for f in settings.formats if f in ("mp4", "gif")]
     try:

@@ -50,6 +50,8 @@ class PreviewConfig:
     """Images rendered per rasterizer call (memory against speed)."""
     quality: int = param(8, ge=1, le=10)
     """MP4 quality on imageio-ffmpeg's scale (10 best)."""
+    progress: bool = True
+    """Show a progress bar while rendering long previews."""
 
 
 def _framing(sequence: MeshSequence) -> tuple[torch.Tensor, float]:
@@ -114,7 +116,7 @@ def orbit_frames(
         desc="preview",
         unit="batch",
         leave=False,
-        disable=length <= cfg.batch,
+        disable=not cfg.progress or length <= cfg.batch,
     ):
         ids = list(range(start, min(start + cfg.batch, length)))
         yield from _render(sequence, ids, cameras[ids[0] : ids[-1] + 1], cfg)
