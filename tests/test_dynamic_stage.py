@@ -170,3 +170,29 @@ def test_two_steps_on_a_tiny_mesh_export_and_read_back(tmp_path):
     for fmt in ("glb", "obj"):
         back = read_sequence(paths[fmt])
         torch.testing.assert_close(back.frames, result.frames, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("deformation", ["jacobian", "vertex"])
+def test_a_stage_restored_from_its_state_continues_exactly(deformation):
+    # 4 steps in one go equal 2 steps, state_dict, a freshly built stage, load, 2 more steps
+    mesh = _plane(4)
+    gt = apply_motion(mesh.vertices, "bend", NUM_FRAMES, 0.3)
+    cfg = DynamicStageConfig(num_frames=NUM_FRAMES, steps=4, resolution=16, deformation=deformation)
+
+    def build() -> DynamicStage:
+        return DynamicStage(mesh, _reference(mesh, gt, 16), cfg)
+
+    whole = build()
+    for i in range(4):
+        whole.step(i)
+    first = build()
+    for i in range(2):
+        first.step(i)
+    state = first.state_dict()
+    second = build()
+    second.load_state_dict(state)
+    for i in range(2, 4):
+        second.step(i)
+    for a, b in zip(whole.parameters, second.parameters):
+        assert torch.equal(a, b)
+    assert not torch.equal(whole.parameters[0], build().parameters[0])  # the steps did move it

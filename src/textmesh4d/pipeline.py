@@ -436,28 +436,17 @@ class _Run:
             self.saved_rng = None
 
     def _dynamic_state(self) -> dict:
-        d = self.dynamic
-        assert d is not None
+        assert self.dynamic is not None
         return {
             "step": self.dynamic_step,
-            "field": d.field.state_dict() if d.field is not None else None,
-            "vertex_offsets": d.vertex_offsets.detach() if d.vertex_offsets is not None else None,
-            "optimizer": d.optimizer.state_dict(),
-            "generator": d.generator.get_state(),
+            "stage": self.dynamic.state_dict(),
             "history": list(self.dynamic_history),
         }
 
     def _load_dynamic_state(self, state: dict) -> None:
-        d = self.dynamic
-        assert d is not None
+        assert self.dynamic is not None
         self.dynamic_step = int(state["step"])
-        with torch.no_grad():
-            if d.field is not None:
-                d.field.load_state_dict(state["field"])
-            if d.vertex_offsets is not None:
-                d.vertex_offsets.copy_(state["vertex_offsets"])
-        d.optimizer.load_state_dict(state["optimizer"])
-        d.generator.set_state(state["generator"])
+        self.dynamic.load_state_dict(state["stage"])
         self.dynamic_history = list(state["history"])
 
     # ----------------------------------------------------------------- stages

@@ -270,6 +270,31 @@ class DynamicStage:
             terms.append(LossTerm("dof", dof, cfg.lambda_dof))
         return terms, guided.logs
 
+    def state_dict(self) -> dict:
+        """The stage's trainable state: deformation parameters, optimizer, random generator.
+
+        With :meth:`load_state_dict` on a stage built the same way, the following steps
+        repeat an uninterrupted run exactly (on the CPU, with a fixed thread count).
+        """
+        return {
+            "field": self.field.state_dict() if self.field is not None else None,
+            "vertex_offsets": (
+                self.vertex_offsets.detach().clone() if self.vertex_offsets is not None else None
+            ),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        with torch.no_grad():
+            if self.field is not None:
+                self.field.load_state_dict(state["field"])
+            if self.vertex_offsets is not None:
+                self.vertex_offsets.copy_(state["vertex_offsets"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+
     def step(self, step: int) -> dict[str, float]:
         """One optimization step; returns the logged values (``skipped`` 1.0 when skipped)."""
         self.optimizer.zero_grad(set_to_none=True)
