@@ -158,3 +158,59 @@ def test_view_command_serves_until_stopped(tmp_path):
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=10)
     assert proc.returncode == 0
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_a_built_wheel_carries_a_working_viewer(tmp_path):
+    # setup.py copies the page and the three.js files it imports into the wheel: the page
+    # served from the wheel's copy alone must load the GLB without errors
+    import shutil
+    import subprocess
+    import sys
+    import zipfile
+
+    from playwright.sync_api import sync_playwright
+
+    # build from a copy: pip builds in the source tree, and a stale build/ there would hide
+    # a file missing from the list
+    root = Path(__file__).resolve().parents[1]
+    source = tmp_path / "source"
+    source.mkdir()
+    for name in ("pyproject.toml", "setup.py", "README.md"):
+        shutil.copy2(root / name, source / name)
+    shutil.copytree(
+        root / "src", source / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info")
+    )
+    (source / "viewer").mkdir()
+    for name in ("index.html", "main.js"):
+        shutil.copy2(root / "viewer" / name, source / "viewer" / name)
+    (source / "viewer" / "node_modules").symlink_to(root / "viewer" / "node_modules")
+    build = tmp_path / "build"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+         "--no-cache-dir", str(source), "-w", str(build)],
+        check=True, capture_output=True, cwd=tmp_path,
+    )  # fmt: skip
+    (wheel,) = build.glob("textmesh4d-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        names = [n for n in archive.namelist() if n.startswith("textmesh4d/viewer_dist/")]
+        archive.extractall(tmp_path / "wheel", members=names)
+    viewer_dir = tmp_path / "wheel" / "textmesh4d" / "viewer_dist"
+    write_glb(waving_flag(4), tmp_path / "glb" / "flag.glb")
+    problems: list[str] = []
+    with serve(tmp_path / "glb", viewer_dir=viewer_dir) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 320, "height": 240})
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(str(e)))
+            page.goto(server.url)
+            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
+            assert page.evaluate("document.body.dataset.state") == "ready"
+            assert page.evaluate("viewer.frames") == 4
+        finally:
+            browser.close()
+    assert problems == []
