@@ -29,3 +29,26 @@ def test_project_error_is_one_line(capsys, tmp_path):
     err = capsys.readouterr().err
     assert code == 2
     assert err.startswith("error: ") and err.count("\n") == 1
+
+
+def test_warnings_print_as_one_line(capsys, monkeypatch):
+    import warnings
+
+    import typer
+
+    import textmesh4d.cli as cli
+
+    tiny = typer.Typer()
+
+    @tiny.command()
+    def repair() -> None:
+        warnings.warn("3 degenerate faces removed", stacklevel=1)
+
+    @tiny.command()
+    def other() -> None:
+        pass
+
+    monkeypatch.setattr(cli, "app", tiny)
+    assert main(["repair"]) == 0
+    assert capsys.readouterr().err == "warning: 3 degenerate faces removed\n"
+    assert warnings.showwarning is not cli._show_warning  # restored after the command

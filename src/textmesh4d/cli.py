@@ -8,6 +8,7 @@ on stderr and a non-zero exit code.
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path  # noqa: F401
 from typing import Annotated, Optional  # noqa: F401  (typer reads these annotations)
 
@@ -449,10 +450,17 @@ def animate(
     _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # a user of the command wants the warning, not the source line that raised it
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     try:
-        result = app(args=argv, standalone_mode=False)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            result = app(args=argv, standalone_mode=False)
     except TextMesh4DError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
