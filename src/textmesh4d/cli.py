@@ -209,15 +209,14 @@ def demo(
     quiet: QuietOption = False,
 ) -> None:
     """Fit a built-in scene's motion (a waving flag by default) from its rendered views, on the CPU."""
-    import time as _time
-
     from textmesh4d.demo import DemoConfig, run_demo, viewing_hint
+    from textmesh4d.rundir import default_run_path
 
     _set_threads(threads)
     cfg = _dynamic_overrides(
         DemoConfig(), steps, frames, resolution, seed, [f"scene={scene}", *(overrides or [])]
     )
-    out = out or Path("runs") / _time.strftime("demo-%Y%m%d-%H%M%S")
+    out = out or default_run_path("demo")
     job = run_demo(cfg, out, force=force, progress=not quiet)
     typer.echo(viewing_hint(job))
 
@@ -250,13 +249,12 @@ def fit(
     quiet: QuietOption = False,
 ) -> None:
     """Fit the motion of MESH to reference videos with known cameras (REFERENCE_DIR)."""
-    import time as _time
-
     from textmesh4d.demo import FitConfig, run_fit, viewing_hint
+    from textmesh4d.rundir import default_run_path
 
     _set_threads(threads)
     cfg = _dynamic_overrides(FitConfig(), steps, None, resolution, seed, overrides)
-    out = out or Path("runs") / _time.strftime("fit-%Y%m%d-%H%M%S")
+    out = out or default_run_path("fit")
     job = run_fit(mesh, reference_dir, cfg, out, force=force, progress=not quiet)
     typer.echo(viewing_hint(job))
 
@@ -356,12 +354,12 @@ def models_check(
 def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet) -> None:
     """Shared body of ``generate`` and ``animate``: a new run, or ``--resume`` of an old one."""
     import re as _re
-    import time as _time
 
     from textmesh4d.errors import ConfigError
     from textmesh4d.pipeline import generate as _generate
     from textmesh4d.pipeline import resolve_config
     from textmesh4d.pipeline import resume as _resume
+    from textmesh4d.rundir import default_run_path
 
     if resume is not None:
         others = {"a prompt": prompt, "a mesh": mesh, "--out": out, "--seed": seed}
@@ -386,7 +384,7 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
         )
         if out is None:
             slug = _re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
-            out = Path("runs") / f"{slug}-{_time.strftime('%Y%m%d-%H%M%S')}"
+            out = default_run_path(slug)
         result = _generate(cfg, out, force=force, progress=not quiet)
     typer.echo(f"run directory: {result.run_dir}")
     for fmt, path in result.exports.items():

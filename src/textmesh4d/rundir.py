@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,11 @@ LOG_NAME = "run.log"
 """File name of the log inside a run directory."""
 
 _LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def default_run_path(stem: str) -> Path:
+    """``runs/<stem>-<date>-<time>``: where a job writes when no ``--out`` is given."""
+    return Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 class RunDirectory:
