@@ -238,6 +238,26 @@ def zbuffer(hv, faces, resolution, consts, sizes):
     return pixel, face
 
 
+@njit(cache=True, inline="always")
+def _fragment_edges(hv, faces, face, pixel, resolution):
+    """A fragment's view, corner vertices, pixel center (row pr, column pc) and the corners'
+    homogeneous coordinates shifted to that center (x_i, y_i), shared by both passes."""
+    h, w = resolution[0], resolution[1]
+    dt = hv.dtype.type
+    v = pixel // (h * w)
+    rem = pixel - v * (h * w)
+    pr = dt(rem // w) + dt(0.5)
+    pc = dt(rem % w) + dt(0.5)
+    a, b, c = faces[face, 0], faces[face, 1], faces[face, 2]
+    x0 = hv[v, a, 0] - pc * hv[v, a, 2]
+    x1 = hv[v, b, 0] - pc * hv[v, b, 2]
+    x2 = hv[v, c, 0] - pc * hv[v, c, 2]
+    y0 = hv[v, a, 1] - pr * hv[v, a, 2]
+    y1 = hv[v, b, 1] - pr * hv[v, b, 2]
+    y2 = hv[v, c, 1] - pr * hv[v, c, 2]
+    return v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2
+
+
 @njit(cache=True)
 def _barycentrics_forward(hv, faces, face, pixel, resolution, bary, view_depth):
     """Perspective-correct barycentrics bary (N,3) and view depth (N,) of fragments.
@@ -246,23 +266,9 @@ def _barycentrics_forward(hv, faces, face, pixel, resolution, bary, view_depth):
     visible face and flat pixel index of each fragment. As the PyTorch path: ``D_i`` from
     coordinates shifted to the pixel center, ``bary = D / ΣD``.
     """
-    h, w = resolution[0], resolution[1]
-    dt = hv.dtype.type
     for n in range(face.shape[0]):
-        v = pixel[n] // (h * w)
-        rem = pixel[n] - v * (h * w)
-        pr = dt(rem // w) + dt(0.5)
-        pc = dt(rem % w) + dt(0.5)
-        a, b, c = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
-        x0, x1, x2 = (
-            hv[v, a, 0] - pc * hv[v, a, 2],
-            hv[v, b, 0] - pc * hv[v, b, 2],
-            hv[v, c, 0] - pc * hv[v, c, 2],
-        )
-        y0, y1, y2 = (
-            hv[v, a, 1] - pr * hv[v, a, 2],
-            hv[v, b, 1] - pr * hv[v, b, 2],
-            hv[v, c, 1] - pr * hv[v, c, 2],
+        v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2 = _fragment_edges(
+            hv, faces, face[n], pixel[n], resolution
         )
         d0, d1, d2 = x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
         s = d0 + d1 + d2
@@ -276,23 +282,9 @@ def _barycentrics_backward(
     hv, faces, face, pixel, resolution, bary, grad_bary, grad_depth, grad_hv
 ):
     """Accumulate into grad_hv (B,V,3) the gradient of :func:`_barycentrics_forward`'s outputs."""
-    h, w = resolution[0], resolution[1]
-    dt = hv.dtype.type
     for n in range(face.shape[0]):
-        v = pixel[n] // (h * w)
-        rem = pixel[n] - v * (h * w)
-        pr = dt(rem // w) + dt(0.5)
-        pc = dt(rem % w) + dt(0.5)
-        a, b, c = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
-        x0, x1, x2 = (
-            hv[v, a, 0] - pc * hv[v, a, 2],
-            hv[v, b, 0] - pc * hv[v, b, 2],
-            hv[v, c, 0] - pc * hv[v, c, 2],
-        )
-        y0, y1, y2 = (
-            hv[v, a, 1] - pr * hv[v, a, 2],
-            hv[v, b, 1] - pr * hv[v, b, 2],
-            hv[v, c, 1] - pr * hv[v, c, 2],
+        v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2 = _fragment_edges(
+            hv, faces, face[n], pixel[n], resolution
         )
         s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
         b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
