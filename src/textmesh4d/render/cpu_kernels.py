@@ -53,183 +53,222 @@ ROWS_PER_BAND = 8
 """Image rows per rasterization task (a task owns its rows: tasks are independent)."""
 
 
-@njit(cache=True)
-def _block_side(extent: int, sizes: np.ndarray) -> int:
-    """Smallest block side ≥ extent (the largest when none is), as the PyTorch path's bucketize."""
-    for s in sizes:
-        if s >= extent:
-            return s
-    return sizes[-1]
+@njit(cache=True, inline="always")
+def _setup_face(hv, faces, v, f, resolution, consts, g, coef, span, boxes):
+    """Set up face f of view v as row g of coef (·,12), span (·,12) float64 and boxes (·,4);
+    False when the face draws nothing (outside [near, far], degenerate, non-finite, no pixel
+    center in its box).
+
+    coef: the oriented edge coefficients ``E_i = h_j × h_k`` (coefficient of x, of y,
+    constant; edge i opposite corner i; image-centered pixel coordinates) and the
+    inverse-depth plane ``ΣE_i/|det|``. span: per edge, a lower and an upper bound line
+    (slope, intercept) of the covered columns of a row in pixel units, widened by a margin
+    that covers the rounding of the edge test (the test itself still decides). boxes: the
+    inclusive pixel box c0, r0, c1, r1.
+    """
+    h, w = resolution[0], resolution[1]
+    dt = hv.dtype.type
+    near, far = consts[0], consts[1]
+    half_w, half_h = dt(w / 2.0), dt(h / 2.0)
+    half, limit = dt(0.5), dt(max(w, h) + 1)
+    k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
+    x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
+    y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
+    w0, w1, w2 = hv[v, k0, 2], hv[v, k1, 2], hv[v, k2, 2]
+    w_min = min(min(w0, w1), w2)
+    w_max = max(max(w0, w1), w2)
+    if not (w_max >= near and w_min <= far):
+        return False
+    if w_min > 0:
+        px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
+        py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
+        lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
+        lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
+        if math.isnan(px0) or math.isnan(px1) or math.isnan(px2):
+            lo_x, hi_x = dt(0.0), limit
+        if math.isnan(py0) or math.isnan(py1) or math.isnan(py2):
+            lo_y, hi_y = dt(0.0), limit
+    else:  # straddles the eye plane: the whole screen, clipped per pixel
+        lo_x = lo_y = dt(0.0)
+        hi_x = hi_y = limit
+    lo_x, hi_x = min(max(lo_x, dt(-1.0)), limit), min(max(hi_x, dt(-1.0)), limit)
+    lo_y, hi_y = min(max(lo_y, dt(-1.0)), limit), min(max(hi_y, dt(-1.0)), limit)
+    # pixel (r, c) has its center at (c + ½, r + ½)
+    c0 = max(int(math.ceil(lo_x - half)), 0)
+    r0 = max(int(math.ceil(lo_y - half)), 0)
+    c1 = min(int(math.floor(hi_x - half)), w - 1)
+    r1 = min(int(math.floor(hi_y - half)), h - 1)
+    if c1 < c0 or r1 < r0:
+        return False
+    cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
+    cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
+    e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
+    e3, e4, e5 = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
+    e6, e7, e8 = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
+    det = cx0 * e0 + cy0 * e1 + w0 * e2
+    finite = math.isfinite(e0) and math.isfinite(e1) and math.isfinite(e2) and math.isfinite(e3)
+    finite = finite and math.isfinite(e4) and math.isfinite(e5) and math.isfinite(e6)
+    finite = finite and math.isfinite(e7) and math.isfinite(e8)
+    if det == 0 or not finite:
+        return False
+    if det < 0:
+        e0, e1, e2, e3, e4, e5, e6, e7, e8 = -e0, -e1, -e2, -e3, -e4, -e5, -e6, -e7, -e8
+    adet = abs(det)
+    e = coef[g]
+    e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8] = e0, e1, e2, e3, e4, e5, e6, e7, e8
+    e[9], e[10], e[11] = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet, (e2 + e5 + e8) / adet
+    # D_i(x) = (E_i1·y + E_i2) + E_i0·x ≥ 0 bounds x on one side: x ≥ or ≤ −(E_i1·y + E_i2)/E_i0;
+    # the margin exceeds the rounding error of evaluating D_i in hv's dtype, in pixels
+    eps = 8.0 * np.finfo(hv.dtype).eps
+    x_max, y_max = w / 2.0 + 1.0, h / 2.0 + 1.0
+    sp = span[g]
+    for i in range(3):
+        ex, ey, ez = float(e[3 * i]), float(e[3 * i + 1]), float(e[3 * i + 2])
+        sp[i], sp[3 + i], sp[6 + i], sp[9 + i] = 0.0, -np.inf, 0.0, np.inf
+        if ex != 0.0:
+            margin = eps * (abs(ey) * y_max + abs(ez) + abs(ex) * x_max) / abs(ex) + 1e-3
+            slope, at0 = -ey / ex, -ez / ex + w / 2.0 - 0.5  # in columns
+            if ex > 0:
+                sp[i], sp[3 + i] = slope, at0 - margin
+            else:
+                sp[6 + i], sp[9 + i] = slope, at0 + margin
+    box = boxes[g]
+    box[0], box[1], box[2], box[3] = c0, r0, c1, r1
+    return True
 
 
 @njit(cache=True)
-def zbuffer(hv, faces, resolution, consts, sizes):
+def _bin_bands(boxes, valid, base, n_faces, n_bands):
+    """(offsets (n_bands+1,), members) CSR lists of the valid faces (rows base … base+F−1 of
+    boxes) per band of :data:`ROWS_PER_BAND` rows, faces in index order."""
+    counts = np.zeros(n_bands + 1, np.int64)
+    for f in range(n_faces):
+        g = base + f
+        if valid[g]:
+            for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
+                counts[band + 1] += 1
+    offsets = np.cumsum(counts)
+    members = np.empty(offsets[-1], np.int64)
+    fill = offsets[:-1].copy()
+    for f in range(n_faces):
+        g = base + f
+        if valid[g]:
+            for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
+                members[fill[band]] = f
+                fill[band] += 1
+    return offsets, members
+
+
+@njit(cache=True)
+def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xcol, best, fid):
+    """Z-buffer of one band of rows: fid (ROWS_PER_BAND, W) int32 gets the visible face (−1
+    where none), best the float32 inverse depth of it (work space).
+
+    Columns of a row are bounded by the face's span lines, then every pixel is tested
+    exactly: all three ``D_i = (E_i1·y + E_i2) + E_i0·x ≥ 0``, the inverse depth
+    ``(P_0·x + P_1·y) + P_2`` within [1/far, 1/near], nearest wins (ties: the lower face,
+    which comes first). xcol (W,): the image-centered x of each column's center.
+    """
+    dt = coef.dtype.type
+    inv_lo, inv_hi = consts[2], consts[3]
+    row_lo = band * ROWS_PER_BAND
+    row_hi = min(row_lo + ROWS_PER_BAND, h) - 1
+    best[:, :] = -np.inf
+    fid[:, :] = -1
+    for m in range(offsets[band], offsets[band + 1]):
+        f = members[m]
+        g = base + f
+        c0, c1 = boxes[g, 0], boxes[g, 2]
+        ex0, ey0, ez0, ex1, ey1, ez1 = (
+            coef[g, 0],
+            coef[g, 1],
+            coef[g, 2],
+            coef[g, 3],
+            coef[g, 4],
+            coef[g, 5],
+        )
+        ex2, ey2, ez2 = coef[g, 6], coef[g, 7], coef[g, 8]
+        px, py, pz = coef[g, 9], coef[g, 10], coef[g, 11]
+        face = np.int32(f)
+        for r in range(max(boxes[g, 1], row_lo), min(boxes[g, 3], row_hi) + 1):
+            y = dt(r + 0.5 - h / 2.0)
+            row0 = ey0 * y + ez0
+            row1 = ey1 * y + ez1
+            row2 = ey2 * y + ez2
+            py_y = py * y
+            yd = float(y)
+            lo = max(
+                max(span[g, 0] * yd + span[g, 3], span[g, 1] * yd + span[g, 4]),
+                span[g, 2] * yd + span[g, 5],
+            )
+            hi = min(
+                min(span[g, 6] * yd + span[g, 9], span[g, 7] * yd + span[g, 10]),
+                span[g, 8] * yd + span[g, 11],
+            )
+            cs, ce = c0, c1
+            if lo > cs:  # also false for NaN: the box stays
+                cs = int(math.ceil(lo)) if lo < c1 + 1 else c1 + 1
+            if hi < ce:
+                ce = int(math.floor(hi)) if hi > c0 - 1 else c0 - 1
+            i = r - row_lo
+            for c in range(cs, ce + 1):
+                x = xcol[c]
+                if row0 + ex0 * x < 0 or row1 + ex1 * x < 0 or row2 + ex2 * x < 0:
+                    continue
+                inv = (px * x + py_y) + pz
+                key = np.float32(inv)
+                if inv >= inv_lo and inv <= inv_hi and key > best[i, c]:
+                    best[i, c] = key
+                    fid[i, c] = face
+
+
+@njit(cache=True)
+def column_centers(w, dtype_like):
+    """(W,) image-centered x of each column's center, ``c + ½ − W/2``, in dtype_like's dtype."""
+    dt = dtype_like.dtype.type
+    xcol = np.empty(w, dtype_like.dtype)
+    for c in range(w):
+        xcol[c] = dt(c + 0.5 - w / 2.0)
+    return xcol
+
+
+@njit(cache=True)
+def zbuffer(hv, faces, resolution, consts):
     """(pixel (N,), face (N,)) int64: the covered pixels' flat indices ``b·H·W + r·W + c`` in
     ascending order and the visible face at each.
 
     hv: (B,V,3) float homogeneous pixel coordinates (X, Y, w) of the vertices (X/w the
     column, Y/w the row). faces: (F,3) int64. resolution: (2,) int64 (H, W).
-    consts: (4,) in hv's dtype: near, far, 1/far, 1/near. sizes: (S,) int64 block sides,
-    ascending.
+    consts: (4,) in hv's dtype: near, far, 1/far, 1/near.
     """
-    n_views = hv.shape[0]
-    n_faces = faces.shape[0]
+    n_views, n_faces = hv.shape[0], faces.shape[0]
     h, w = resolution[0], resolution[1]
-    dt = hv.dtype.type
-    near, far, inv_lo, inv_hi = consts[0], consts[1], consts[2], consts[3]
-    half_w, half_h = dt(w / 2.0), dt(h / 2.0)
-    half, limit = dt(0.5), dt(max(w, h) + 1)
-    n_faces_all = n_views * n_faces
-    face_id = np.full((n_views, h, w), -1, np.int64)
-    boxes = np.empty((n_faces_all, 6), np.int64)  # c0, r0, c1, r1, block side x, block side y
-    coef = np.empty((n_faces_all, 12), hv.dtype)  # E (edge-major), then the inverse-depth plane
-    valid = np.zeros(n_faces_all, np.bool_)
-    for g in range(n_faces_all):
-        v = g // n_faces
-        f = g - v * n_faces
-        k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-        x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
-        y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
-        w0, w1, w2 = hv[v, k0, 2], hv[v, k1, 2], hv[v, k2, 2]
-        w_min = min(min(w0, w1), w2)
-        w_max = max(max(w0, w1), w2)
-        if not (w_max >= near and w_min <= far):
-            continue
-        if w_min > 0:
-            px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
-            py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
-            lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
-            lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
-            if math.isnan(px0) or math.isnan(px1) or math.isnan(px2):
-                lo_x, hi_x = dt(0.0), limit
-            if math.isnan(py0) or math.isnan(py1) or math.isnan(py2):
-                lo_y, hi_y = dt(0.0), limit
-        else:  # straddles the eye plane: the whole screen, clipped per pixel
-            lo_x = lo_y = dt(0.0)
-            hi_x = hi_y = limit
-        lo_x, hi_x = min(max(lo_x, dt(-1.0)), limit), min(max(hi_x, dt(-1.0)), limit)
-        lo_y, hi_y = min(max(lo_y, dt(-1.0)), limit), min(max(hi_y, dt(-1.0)), limit)
-        # pixel (r, c) has its center at (c + ½, r + ½)
-        c0 = max(int(math.ceil(lo_x - half)), 0)
-        r0 = max(int(math.ceil(lo_y - half)), 0)
-        c1 = min(int(math.floor(hi_x - half)), w - 1)
-        r1 = min(int(math.floor(hi_y - half)), h - 1)
-        if c1 < c0 or r1 < r0:
-            continue
-        cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
-        cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
-        # E_i = h_j × h_k as (coefficient of x, of y, constant), edge i opposite corner i
-        e = coef[g]
-        e[0], e[1], e[2] = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
-        e[3], e[4], e[5] = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
-        e[6], e[7], e[8] = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
-        det = cx0 * e[0] + cy0 * e[1] + w0 * e[2]
-        finite = True
-        for i in range(9):
-            finite = finite and math.isfinite(e[i])
-        if det == 0 or not finite:
-            continue
-        if det < 0:
-            for i in range(9):
-                e[i] = -e[i]
-        adet = abs(det)
-        for c in range(3):
-            e[9 + c] = (e[c] + e[3 + c] + e[6 + c]) / adet
-        boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = c0, r0, c1, r1
-        boxes[g, 4] = _block_side(c1 - c0 + 1, sizes)
-        boxes[g, 5] = _block_side(r1 - r0 + 1, sizes)
-        valid[g] = True
-
-    # bin the faces of each view into bands of rows (CSR lists, faces in index order)
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    counts = np.zeros(n_views * n_bands + 1, np.int64)
+    coef = np.empty((n_faces, 12), hv.dtype)
+    span = np.empty((n_faces, 12), np.float64)
+    boxes = np.empty((n_faces, 4), np.int64)
+    valid = np.zeros(n_faces, np.bool_)
+    xcol = column_centers(w, hv)
+    best = np.empty((ROWS_PER_BAND, w), np.float32)
+    fid = np.empty((ROWS_PER_BAND, w), np.int32)
+    face_id = np.empty((n_views, h, w), np.int32)
+    n_covered = 0
     for v in range(n_views):
         for f in range(n_faces):
-            g = v * n_faces + f
-            if valid[g]:
-                for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
-                    counts[v * n_bands + band + 1] += 1
-    offsets = np.cumsum(counts)
-    members = np.empty(offsets[-1], np.int64)
+            valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
+        offsets, members = _bin_bands(boxes, valid, 0, n_faces, n_bands)
+        for band in range(n_bands):
+            _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
+            row_lo = band * ROWS_PER_BAND
+            for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
+                for c in range(w):
+                    face_id[v, r, c] = fid[r - row_lo, c]
+                    n_covered += fid[r - row_lo, c] >= 0
+    pixel = np.empty(n_covered, np.int64)
+    face = np.empty(n_covered, np.int64)
+    k = 0
     for v in range(n_views):
-        fill = offsets[v * n_bands : (v + 1) * n_bands].copy()
-        for f in range(n_faces):
-            g = v * n_faces + f
-            if valid[g]:
-                for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
-                    members[fill[band]] = f
-                    fill[band] += 1
-
-    for task in range(n_views * n_bands):
-        v = task // n_bands
-        band = task - v * n_bands
-        row_lo = band * ROWS_PER_BAND
-        row_hi = min(row_lo + ROWS_PER_BAND, h) - 1
-        best = np.full((ROWS_PER_BAND, w), -np.inf, np.float32)
-        for m in range(offsets[task], offsets[task + 1]):
-            f = members[m]
-            g = v * n_faces + f
-            c0, r0, c1, r1, sx, sy = (
-                boxes[g, 0],
-                boxes[g, 1],
-                boxes[g, 2],
-                boxes[g, 3],
-                boxes[g, 4],
-                boxes[g, 5],
-            )
-            ex0, ey0, ez0, ex1, ey1, ez1 = (
-                coef[g, 0],
-                coef[g, 1],
-                coef[g, 2],
-                coef[g, 3],
-                coef[g, 4],
-                coef[g, 5],
-            )
-            ex2, ey2, ez2 = coef[g, 6], coef[g, 7], coef[g, 8]
-            px, py, pz = coef[g, 9], coef[g, 10], coef[g, 11]
-            for r in range(max(r0, row_lo), min(r1, row_hi) + 1):
-                y = dt(r + 0.5 - h / 2.0)
-                row0 = ey0 * y + ez0
-                row1 = ey1 * y + ez1
-                row2 = ey2 * y + ez2
-                anchor_r = r0 + ((r - r0) // sy) * sy
-                y0 = dt(anchor_r + 0.5 - h / 2.0)
-                iy = dt(r - anchor_r)
-                # the inverse depth from each block's anchor, as the PyTorch path evaluates it
-                for anchor_c in range(c0, c1 + 1, sx):
-                    x0 = dt(anchor_c + 0.5 - w / 2.0)
-                    at_anchor = px * x0 + py * y0 + pz
-                    for c in range(anchor_c, min(anchor_c + sx, c1 + 1)):
-                        x = dt(c + 0.5 - w / 2.0)
-                        if row0 + ex0 * x < 0 or row1 + ex1 * x < 0 or row2 + ex2 * x < 0:
-                            continue
-                        inv = at_anchor + px * dt(c - anchor_c) + py * iy
-                        if not (inv >= inv_lo and inv <= inv_hi):
-                            continue
-                        key = np.float32(inv)
-                        slot = best[r - row_lo, c]
-                        if key > slot or (key == slot and f < face_id[v, r, c]):
-                            best[r - row_lo, c] = key
-                            face_id[v, r, c] = f
-
-    # compact the covered pixels, band by band (bands in order: ascending flat indices)
-    covered = np.zeros(n_views * n_bands + 1, np.int64)
-    for task in range(n_views * n_bands):
-        v = task // n_bands
-        row_lo = (task - v * n_bands) * ROWS_PER_BAND
-        n = 0
-        for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
-            for c in range(w):
-                n += face_id[v, r, c] >= 0
-        covered[task + 1] = n
-    starts = np.cumsum(covered)
-    pixel = np.empty(starts[-1], np.int64)
-    face = np.empty(starts[-1], np.int64)
-    for task in range(n_views * n_bands):
-        v = task // n_bands
-        row_lo = (task - v * n_bands) * ROWS_PER_BAND
-        k = starts[task]
-        for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
+        for r in range(h):
             for c in range(w):
                 if face_id[v, r, c] >= 0:
                     pixel[k] = (v * h + r) * w + c
@@ -239,23 +278,70 @@ def zbuffer(hv, faces, resolution, consts, sizes):
 
 
 @njit(cache=True, inline="always")
-def _fragment_edges(hv, faces, face, pixel, resolution):
-    """A fragment's view, corner vertices, pixel center (row pr, column pc) and the corners'
-    homogeneous coordinates shifted to that center (x_i, y_i), shared by both passes."""
-    h, w = resolution[0], resolution[1]
+def _edges_at(hv, faces, face, v, r, c):
+    """Face ``face``'s corner vertices in view v, the center (row pr, column pc) of pixel
+    (r, c) and the corners' homogeneous coordinates shifted to that center (x_i, y_i)."""
     dt = hv.dtype.type
-    v = pixel // (h * w)
-    rem = pixel - v * (h * w)
-    pr = dt(rem // w) + dt(0.5)
-    pc = dt(rem % w) + dt(0.5)
-    a, b, c = faces[face, 0], faces[face, 1], faces[face, 2]
+    pr = dt(r) + dt(0.5)
+    pc = dt(c) + dt(0.5)
+    a, b, k = faces[face, 0], faces[face, 1], faces[face, 2]
     x0 = hv[v, a, 0] - pc * hv[v, a, 2]
     x1 = hv[v, b, 0] - pc * hv[v, b, 2]
-    x2 = hv[v, c, 0] - pc * hv[v, c, 2]
+    x2 = hv[v, k, 0] - pc * hv[v, k, 2]
     y0 = hv[v, a, 1] - pr * hv[v, a, 2]
     y1 = hv[v, b, 1] - pr * hv[v, b, 2]
-    y2 = hv[v, c, 1] - pr * hv[v, c, 2]
-    return v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2
+    y2 = hv[v, k, 1] - pr * hv[v, k, 2]
+    return a, b, k, pr, pc, x0, x1, x2, y0, y1, y2
+
+
+@njit(cache=True, inline="always")
+def _split_pixel(pixel, resolution):
+    """(view, row, column) of a flat pixel index ``b·H·W + r·W + c``."""
+    h, w = resolution[0], resolution[1]
+    v = pixel // (h * w)
+    rem = pixel - v * (h * w)
+    return v, rem // w, rem % w
+
+
+@njit(cache=True, inline="always")
+def _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2):
+    """Perspective-correct barycentrics and view depth from the shifted corners: as the
+    PyTorch path, ``D_i`` from coordinates shifted to the pixel center, ``bary = D / ΣD``."""
+    d0, d1, d2 = x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
+    s = d0 + d1 + d2
+    b0, b1, b2 = d0 / s, d1 / s, d2 / s
+    return b0, b1, b2, b0 * hv[v, a, 2] + b1 * hv[v, b, 2] + b2 * hv[v, k, 2]
+
+
+@njit(cache=True, inline="always")
+def _bary_backward_at(
+    hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz, grad_hv
+):
+    """Accumulate into grad_hv (B,V,3) the gradient of :func:`_bary_at`'s barycentrics
+    (g0, g1, g2) and view depth (gz) of one fragment."""
+    s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
+    # depth = Σ b_i·w_i: its gradient reaches the barycentrics and the w_i directly
+    g0 = g0 + gz * hv[v, a, 2]
+    g1 = g1 + gz * hv[v, b, 2]
+    g2 = g2 + gz * hv[v, k, 2]
+    mean = g0 * b0 + g1 * b1 + g2 * b2
+    # b_i = D_i / ΣD: ∂L/∂D_j = (g_j − Σ g_i·b_i) / ΣD
+    e0, e1, e2 = (g0 - mean) / s, (g1 - mean) / s, (g2 - mean) / s
+    gx0 = e1 * -y2 + e2 * y1
+    gx1 = e0 * y2 + e2 * -y0
+    gx2 = e0 * -y1 + e1 * y0
+    gy0 = e1 * x2 + e2 * -x1
+    gy1 = e0 * -x2 + e2 * x0
+    gy2 = e0 * x1 + e1 * -x0
+    grad_hv[v, a, 0] += gx0
+    grad_hv[v, b, 0] += gx1
+    grad_hv[v, k, 0] += gx2
+    grad_hv[v, a, 1] += gy0
+    grad_hv[v, b, 1] += gy1
+    grad_hv[v, k, 1] += gy2
+    grad_hv[v, a, 2] += -pc * gx0 - pr * gy0 + gz * b0
+    grad_hv[v, b, 2] += -pc * gx1 - pr * gy1 + gz * b1
+    grad_hv[v, k, 2] += -pc * gx2 - pr * gy2 + gz * b2
 
 
 @njit(cache=True)
@@ -263,18 +349,14 @@ def _barycentrics_forward(hv, faces, face, pixel, resolution, bary, view_depth):
     """Perspective-correct barycentrics bary (N,3) and view depth (N,) of fragments.
 
     hv: (B,V,3) homogeneous pixel coordinates; faces: (F,3) int64; face, pixel: (N,) int64
-    visible face and flat pixel index of each fragment. As the PyTorch path: ``D_i`` from
-    coordinates shifted to the pixel center, ``bary = D / ΣD``.
+    visible face and flat pixel index of each fragment (:func:`_bary_at`).
     """
     for n in range(face.shape[0]):
-        v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2 = _fragment_edges(
-            hv, faces, face[n], pixel[n], resolution
-        )
-        d0, d1, d2 = x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
-        s = d0 + d1 + d2
-        b0, b1, b2 = d0 / s, d1 / s, d2 / s
+        v, r, c = _split_pixel(pixel[n], resolution)
+        a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, face[n], v, r, c)
+        b0, b1, b2, z = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
         bary[n, 0], bary[n, 1], bary[n, 2] = b0, b1, b2
-        view_depth[n] = b0 * hv[v, a, 2] + b1 * hv[v, b, 2] + b2 * hv[v, c, 2]
+        view_depth[n] = z
 
 
 @njit(cache=True)
@@ -283,34 +365,13 @@ def _barycentrics_backward(
 ):
     """Accumulate into grad_hv (B,V,3) the gradient of :func:`_barycentrics_forward`'s outputs."""
     for n in range(face.shape[0]):
-        v, a, b, c, pr, pc, x0, x1, x2, y0, y1, y2 = _fragment_edges(
-            hv, faces, face[n], pixel[n], resolution
-        )
-        s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
-        b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
-        gz = grad_depth[n]
-        # depth = Σ b_i·w_i: its gradient reaches the barycentrics and the w_i directly
-        g0 = grad_bary[n, 0] + gz * hv[v, a, 2]
-        g1 = grad_bary[n, 1] + gz * hv[v, b, 2]
-        g2 = grad_bary[n, 2] + gz * hv[v, c, 2]
-        mean = g0 * b0 + g1 * b1 + g2 * b2
-        # b_i = D_i / ΣD: ∂L/∂D_j = (g_j − Σ g_i·b_i) / ΣD
-        e0, e1, e2 = (g0 - mean) / s, (g1 - mean) / s, (g2 - mean) / s
-        gx0 = e1 * -y2 + e2 * y1
-        gx1 = e0 * y2 + e2 * -y0
-        gx2 = e0 * -y1 + e1 * y0
-        gy0 = e1 * x2 + e2 * -x1
-        gy1 = e0 * -x2 + e2 * x0
-        gy2 = e0 * x1 + e1 * -x0
-        grad_hv[v, a, 0] += gx0
-        grad_hv[v, b, 0] += gx1
-        grad_hv[v, c, 0] += gx2
-        grad_hv[v, a, 1] += gy0
-        grad_hv[v, b, 1] += gy1
-        grad_hv[v, c, 1] += gy2
-        grad_hv[v, a, 2] += -pc * gx0 - pr * gy0 + gz * b0
-        grad_hv[v, b, 2] += -pc * gx1 - pr * gy1 + gz * b1
-        grad_hv[v, c, 2] += -pc * gx2 - pr * gy2 + gz * b2
+        v, r, c = _split_pixel(pixel[n], resolution)
+        a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, face[n], v, r, c)
+        _bary_backward_at(
+            hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2,
+            bary[n, 0], bary[n, 1], bary[n, 2],
+            grad_bary[n, 0], grad_bary[n, 1], grad_bary[n, 2], grad_depth[n], grad_hv,
+        )  # fmt: skip
 
 
 @njit(cache=True)
@@ -462,29 +523,44 @@ def edge_topology(faces, n_verts):
 
 
 @njit(cache=True)
-def _adjacent_alike(v, fa, fb, topology, orient):
-    """Whether faces fa and fb (≥ 0) of view v share an edge and wind the same way."""
+def _adjacent_alike(fa, fb, topology, orient):
+    """Whether faces fa and fb (≥ 0) share an edge and wind the same way (orient of one view)."""
     shared = topology[fa, 0] == fb or topology[fa, 1] == fb or topology[fa, 2] == fb
-    return shared and orient[v, fa] == orient[v, fb]
+    return shared and orient[fa] == orient[fb]
+
+
+@njit(cache=True)
+def _face_orientation(proj, cw, v, faces, orient, front):
+    """Fill orient (F,) with each face's winding in view v's image (+1, −1, 0 degenerate) and
+    front (F,) with whether all its corners are in front of the eye; proj (B,V,2) projected
+    vertices in pixels, cw (B,V) clip w."""
+    for f in range(faces.shape[0]):
+        k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        d1x, d1y = proj[v, k1, 0] - proj[v, k0, 0], proj[v, k1, 1] - proj[v, k0, 1]
+        d2x, d2y = proj[v, k2, 0] - proj[v, k0, 0], proj[v, k2, 1] - proj[v, k0, 1]
+        cross = d1x * d2y - d1y * d2x
+        orient[f] = 1.0 if cross > 0 else (-1.0 if cross < 0 else 0.0)
+        front[f] = cw[v, k0] > 0 and cw[v, k1] > 0 and cw[v, k2] > 0
 
 
 @njit(cache=True)
 def _walk_to_silhouette(v, p_in, p_out, face_id, proj, faces, topology, orient, front, max_walk):
     """(face, edge) where the segment between the centers of pixels p_in and p_out (flat
-    indices into view v's image) leaves the surface, following it from p_in's face across
-    shared edges; (−1, −1) when it ends on the surface or reaches p_out's face first."""
-    w = face_id.shape[2]
+    indices into view v's image face_id (H,W)) leaves the surface, following it from p_in's
+    face across shared edges; (−1, −1) when it ends on the surface or reaches p_out's face
+    first. orient, front (F,): of view v (:func:`_face_orientation`)."""
+    w = face_id.shape[1]
     r_in, c_in = p_in // w, p_in % w
     r_out, c_out = p_out // w, p_out % w
-    f_out = face_id[v, r_out, c_out]
-    cur = face_id[v, r_in, c_in]
-    if cur < 0 or not front[v, cur]:
+    f_out = face_id[r_out, c_out]
+    cur = face_id[r_in, c_in]
+    if cur < 0 or not front[cur]:
         return -1, -1
     dt = proj.dtype.type
     ax, ay = dt(c_in) + dt(0.5), dt(r_in) + dt(0.5)
     bx, by = dt(c_out) + dt(0.5), dt(r_out) + dt(0.5)
     for _ in range(max_walk):
-        s = orient[v, cur]
+        s = orient[cur]
         t_exit = np.inf
         edge = 0
         for i in range(3):
@@ -501,7 +577,7 @@ def _walk_to_silhouette(v, p_in, p_out, face_id, proj, faces, topology, orient, 
         if not t_exit <= 1.0:
             return -1, -1  # the segment ends on this face
         nb = topology[cur, edge]
-        if not (nb >= 0 and orient[v, nb] == orient[v, cur] and front[v, nb]):
+        if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
             return cur, edge
         if nb == f_out:
             return -1, -1
@@ -510,73 +586,70 @@ def _walk_to_silhouette(v, p_in, p_out, face_id, proj, faces, topology, orient, 
 
 
 @njit(cache=True)
+def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n):
+    """Append the blended silhouette pairs of view v to pairs (cap,4) int64 from row n, growing
+    it when full; returns (pairs, new n). Rows: (p_in, p_out, a, b), flat pixel indices
+    (v·H·W + r·W + c) of the nearer and the farther pixel and the rows (v·V + vertex) of the
+    silhouette edge's ends in proj (B,V,2) flattened.
+
+    face_id (H,W) (−1 empty), depth (H,W) (view depth, inf where empty) of the view. Same
+    rules as the PyTorch ``antialias``: pairs of horizontally or vertically adjacent pixels
+    showing faces that are not alike neighbors; the walk of :func:`_walk_to_silhouette`;
+    horizontal pairs keep steep edges, vertical pairs flat ones.
+    """
+    h, w = face_id.shape
+    n_verts = proj.shape[1]
+    for axis in range(2):
+        for r in range(h - axis):
+            for c in range(w - 1 + axis):
+                r2, c2 = r + axis, c + 1 - axis
+                fa, fb = face_id[r, c], face_id[r2, c2]
+                if fa == fb or (fa >= 0 and fb >= 0 and _adjacent_alike(fa, fb, topology, orient)):
+                    continue
+                p_a, p_b = r * w + c, r2 * w + c2
+                if depth[r, c] <= depth[r2, c2]:
+                    p_in, p_out = p_a, p_b
+                else:
+                    p_in, p_out = p_b, p_a
+                face, edge = _walk_to_silhouette(
+                    v, p_in, p_out, face_id, proj, faces, topology, orient, front, max_walk
+                )
+                if face < 0:
+                    continue
+                ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
+                dx = proj[v, kb, 0] - proj[v, ka, 0]
+                dy = proj[v, kb, 1] - proj[v, ka, 1]
+                if (abs(dy) >= abs(dx)) != (axis == 0):
+                    continue
+                if n == pairs.shape[0]:
+                    grown = np.empty((2 * n + 256, 4), np.int64)
+                    grown[:n] = pairs[:n]
+                    pairs = grown
+                pairs[n, 0], pairs[n, 1] = v * h * w + p_in, v * h * w + p_out
+                pairs[n, 2], pairs[n, 3] = v * n_verts + ka, v * n_verts + kb
+                n += 1
+    return pairs, n
+
+
+@njit(cache=True)
 def silhouette_pairs(face_id, depth, proj, cw, faces, topology, max_walk):
-    """(M,4) int64 rows (p_in, p_out, a, b) of the pixel pairs that :func:`antialias_apply` blends.
+    """(M,4) int64 rows (p_in, p_out, a, b) of the pixel pairs that :func:`antialias_apply`
+    blends, view after view (:func:`_view_pairs`).
 
     face_id: (B,H,W) int64 (−1 empty); depth: (B,H,W) view depth (inf where empty);
     proj: (B,V,2) projected vertices in pixels; cw: (B,V) clip w; faces, topology: (F,3).
-    p_in/p_out are flat pixel indices (b·H·W + r·W + c) of the nearer and the farther pixel,
-    a/b the rows (b·V + vertex) of the silhouette edge's ends in proj; a = −1 marks a pair
-    that is not blended. Same rules as the PyTorch ``antialias``: pairs of horizontally or
-    vertically adjacent pixels showing faces that are not alike neighbors; the walk of
-    :func:`_walk_to_silhouette`; horizontal pairs keep steep edges, vertical pairs flat ones.
     """
-    n_views, h, w = face_id.shape
-    n_verts = proj.shape[1]
     n_faces = faces.shape[0]
-    orient = np.zeros((n_views, n_faces), proj.dtype)
-    front = np.zeros((n_views, n_faces), np.bool_)
-    for g in range(n_views * n_faces):
-        v = g // n_faces
-        f = g - v * n_faces
-        k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-        d1x, d1y = proj[v, k1, 0] - proj[v, k0, 0], proj[v, k1, 1] - proj[v, k0, 1]
-        d2x, d2y = proj[v, k2, 0] - proj[v, k0, 0], proj[v, k2, 1] - proj[v, k0, 1]
-        cross = d1x * d2y - d1y * d2x
-        orient[v, f] = 1.0 if cross > 0 else (-1.0 if cross < 0 else 0.0)
-        front[v, f] = cw[v, k0] > 0 and cw[v, k1] > 0 and cw[v, k2] > 0
-    counts = np.zeros(n_views + 1, np.int64)
-    for v in range(n_views):
-        n = 0
-        for axis in range(2):
-            for r in range(h - axis):
-                for c in range(w - 1 + axis):
-                    fa, fb = face_id[v, r, c], face_id[v, r + axis, c + 1 - axis]
-                    if fa != fb and not (
-                        fa >= 0 and fb >= 0 and _adjacent_alike(v, fa, fb, topology, orient)
-                    ):
-                        n += 1
-        counts[v + 1] = n
-    offsets = np.cumsum(counts)
-    pairs = np.full((offsets[-1], 4), -1, np.int64)
-    for v in range(n_views):
-        k = offsets[v]
-        for axis in range(2):
-            for r in range(h - axis):
-                for c in range(w - 1 + axis):
-                    r2, c2 = r + axis, c + 1 - axis
-                    fa, fb = face_id[v, r, c], face_id[v, r2, c2]
-                    if fa == fb or (
-                        fa >= 0 and fb >= 0 and _adjacent_alike(v, fa, fb, topology, orient)
-                    ):
-                        continue
-                    p_a, p_b = r * w + c, r2 * w + c2
-                    if depth[v, r, c] <= depth[v, r2, c2]:
-                        p_in, p_out = p_a, p_b
-                    else:
-                        p_in, p_out = p_b, p_a
-                    pairs[k, 0], pairs[k, 1] = v * h * w + p_in, v * h * w + p_out
-                    face, edge = _walk_to_silhouette(
-                        v, p_in, p_out, face_id, proj, faces, topology, orient, front, max_walk
-                    )
-                    if face >= 0:
-                        ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
-                        dx = proj[v, kb, 0] - proj[v, ka, 0]
-                        dy = proj[v, kb, 1] - proj[v, ka, 1]
-                        if (abs(dy) >= abs(dx)) == (axis == 0):
-                            pairs[k, 2], pairs[k, 3] = v * n_verts + ka, v * n_verts + kb
-                    k += 1
-    return pairs
+    orient = np.zeros(n_faces, proj.dtype)
+    front = np.zeros(n_faces, np.bool_)
+    pairs = np.empty((1024, 4), np.int64)
+    n = 0
+    for v in range(face_id.shape[0]):
+        _face_orientation(proj, cw, v, faces, orient, front)
+        pairs, n = _view_pairs(
+            v, face_id[v], depth[v], proj, faces, topology, orient, front, max_walk, pairs, n
+        )
+    return pairs[:n].copy()
 
 
 @njit(cache=True)
@@ -764,32 +837,110 @@ class Composite(torch.autograd.Function):
 
 
 SHADE_MODES = {"albedo": 0, "lambert": 1, "normal": 2}
-"""Shading mode codes of :class:`Shade`."""
+"""Shading mode codes of :class:`Shade` and the one-pass render."""
+
+# The per-fragment helpers below either take arrays and have no branches, or take only
+# scalars: numba keeps reference counts on arrays passed into inlined code with branches,
+# an atomic increment and decrement per fragment that cost more than the shading itself.
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lerp(table, t, k0, k1, k2, b0, b1, b2, ch):
     """Channel ch of table (B|1,V,3), view t, interpolated over the vertices k0, k1, k2."""
     return b0 * table[t, k0, ch] + b1 * table[t, k1, ch] + b2 * table[t, k2, ch]
 
 
+@njit(cache=True, inline="always")
+def _lerp3(table, t, k0, k1, k2, b0, b1, b2):
+    """The three channels of table (B|1,V,3), view t, interpolated over k0, k1, k2."""
+    return (
+        _lerp(table, t, k0, k1, k2, b0, b1, b2, 0),
+        _lerp(table, t, k0, k1, k2, b0, b1, b2, 1),
+        _lerp(table, t, k0, k1, k2, b0, b1, b2, 2),
+    )
+
+
+@njit(cache=True, inline="always")
+def _facing(tp, v, k0, k1, k2, b0, b1, b2, points, eye, nx, ny, nz):
+    """+1, or −1 where the unit normal (nx, ny, nz) at the fragment points away from view v's
+    eye (points (B|1,V,3) row tp, eye (B,3))."""
+    px, py, pz = _lerp3(points, tp, k0, k1, k2, b0, b1, b2)
+    dot = nx * (eye[v, 0] - px) + ny * (eye[v, 1] - py) + nz * (eye[v, 2] - pz)
+    return points.dtype.type(-1.0 if dot < 0 else 1.0)
+
+
+@njit(cache=True, inline="always")
+def _unit(x, y, z):
+    """(nx, ny, nz, m, |x|) with n = x / m, m = max(|x|, 1e-20), as normalize(eps=1e-20)."""
+    length = math.sqrt(x * x + y * y + z * z)
+    m = max(length, type(x)(1e-20))
+    return x / m, y / m, z / m, m, length
+
+
+@njit(cache=True, inline="always")
+def _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab):
+    """Color of a fragment with unit normal n, facing sign s, light l, albedo a.
+
+    As the PyTorch path (mode, :data:`SHADE_MODES`): the albedo; shading.lambert, two-sided
+    (the normal flipped by s when facing away from the eye); shading.normal_color.
+    """
+    if mode == 0:
+        return ar, ag, ab
+    half = type(nx)(0.5)
+    if mode == 2:
+        return nx * half + half, ny * half + half, nz * half + half
+    d = s * (nx * lx + ny * ly + nz * lz)
+    scale = ambient + (type(nx)(1.0) - ambient) * max(d, type(nx)(0.0))
+    return ar * scale, ag * scale, ab * scale
+
+
+@njit(cache=True, inline="always")
+def _shade_grad(
+    mode, ambient, nx, ny, nz, m, length, s, lx, ly, lz, ar, ag, ab, gc0, gc1, gc2, gnx, gny, gnz
+):
+    """Backward of :func:`_shade_color` and :func:`_unit` for the color gradient gc and the unit
+    normal's gradient gn: (gradient of the unnormalized normal (3), of the albedo (3), g_d),
+    the light's gradient being g_d·n."""
+    dt = type(nx)
+    zero, one = dt(0.0), dt(1.0)
+    ga0 = ga1 = ga2 = g_d = zero
+    if mode == 0:
+        ga0, ga1, ga2 = gc0, gc1, gc2
+    elif mode == 2:
+        gnx += dt(0.5) * gc0
+        gny += dt(0.5) * gc1
+        gnz += dt(0.5) * gc2
+    else:
+        d = s * (nx * lx + ny * ly + nz * lz)
+        scale = ambient + (one - ambient) * max(d, zero)
+        ga0, ga1, ga2 = gc0 * scale, gc1 * scale, gc2 * scale
+        if d >= 0:  # clamp_min passes the gradient at its bound, as PyTorch's
+            g_d = (gc0 * ar + gc1 * ag + gc2 * ab) * (one - ambient) * s
+            gnx += g_d * lx
+            gny += g_d * ly
+            gnz += g_d * lz
+    # n = x / max(|x|, eps)
+    if length >= dt(1e-20):
+        dot = nx * gnx + ny * gny + nz * gnz
+        return (gnx - nx * dot) / m, (gny - ny * dot) / m, (gnz - nz * dot) / m, ga0, ga1, ga2, g_d
+    return gnx / m, gny / m, gnz / m, ga0, ga1, ga2, g_d
+
+
+@njit(cache=True, inline="always")
+def _corner_scatter(table, grad_table, t, row, bk, gx, gy, gz):
+    """table[t, row]·g (the gradient of the corner's barycentric through this table), and
+    grad_table[t, row] += bk·g."""
+    grad_table[t, row, 0] += bk * gx
+    grad_table[t, row, 1] += bk * gy
+    grad_table[t, row, 2] += bk * gz
+    return table[t, row, 0] * gx + table[t, row, 1] * gy + table[t, row, 2] * gz
+
+
 @njit(cache=True)
 def _shade_forward(
-    bary,
-    faces,
-    face,
-    pixel,
-    hw,
-    normals,
-    colors,
-    albedo,
-    points,
-    eye,
-    light,
-    consts,
-    out_color,
-    out_normal,
-):
+    bary, faces, face, pixel, hw, normals, colors, albedo, points, eye, light, consts,
+    out_color, out_normal,
+):  # fmt: skip
     """Shade fragments: interpolated unit normals out_normal (N,3) and colors out_color (N,3).
 
     bary (N,3); faces (F,3) int64; face, pixel (N,) int64 visible face and flat pixel index
@@ -797,161 +948,80 @@ def _shade_forward(
     vertex normals and positions; colors (B|1,V,3) vertex colors, or (0,V,3) to take albedo
     (N,3) per fragment, or both empty for the constant albedo consts[1]; eye (B,3); light
     (B|1,3) unit directions toward the light; consts: mode (:data:`SHADE_MODES`), gray,
-    ambient. As the PyTorch path: ``normalize(Σ b·n, eps=1e-20)``, then shading.lambert
-    (two-sided: flipped when facing away from the eye) or normal_color.
+    ambient (see :func:`_shade_color`).
     """
-    mode, gray, ambient = int(consts[0]), consts[1], consts[2]
     dt = bary.dtype.type
-    eps, half, one, zero = dt(1e-20), dt(0.5), dt(1.0), dt(0.0)
+    mode, gray, ambient = int(consts[0]), dt(consts[1]), dt(consts[2])
     for n in range(bary.shape[0]):
         v = pixel[n] // hw
+        tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
+        tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         k0, k1, k2 = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
         b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
-        tn = v if normals.shape[0] > 1 else 0
-        x = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 0)
-        y = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 1)
-        z = _lerp(normals, tn, k0, k1, k2, b0, b1, b2, 2)
-        m = max(math.sqrt(x * x + y * y + z * z), eps)
-        nx, ny, nz = x / m, y / m, z / m
-        out_normal[n, 0], out_normal[n, 1], out_normal[n, 2] = nx, ny, nz
+        x, y, z = _lerp3(normals, tn, k0, k1, k2, b0, b1, b2)
+        nx, ny, nz, _, _ = _unit(x, y, z)
         if colors.shape[0] > 0:
-            tc = v if colors.shape[0] > 1 else 0
-            ar = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 0)
-            ag = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 1)
-            ab = _lerp(colors, tc, k0, k1, k2, b0, b1, b2, 2)
+            ar, ag, ab = _lerp3(colors, tc, k0, k1, k2, b0, b1, b2)
         elif albedo.shape[0] > 0:
             ar, ag, ab = albedo[n, 0], albedo[n, 1], albedo[n, 2]
         else:
             ar = ag = ab = gray
-        if mode == 0:
-            out_color[n, 0], out_color[n, 1], out_color[n, 2] = ar, ag, ab
-        elif mode == 2:
-            out_color[n, 0], out_color[n, 1] = nx * half + half, ny * half + half
-            out_color[n, 2] = nz * half + half
-        else:
-            s = _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz)
-            tl = v if light.shape[0] > 1 else 0
-            d = s * (nx * light[tl, 0] + ny * light[tl, 1] + nz * light[tl, 2])
-            scale = ambient + (one - ambient) * max(d, zero)
-            out_color[n, 0], out_color[n, 1], out_color[n, 2] = ar * scale, ag * scale, ab * scale
-
-
-@njit(cache=True)
-def _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz):
-    """+1, or −1 where the unit normal (nx, ny, nz) of fragment n points away from the eye."""
-    b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
-    tp = v if points.shape[0] > 1 else 0
-    ex = eye[v, 0] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 0)
-    ey = eye[v, 1] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 1)
-    ez = eye[v, 2] - _lerp(points, tp, k0, k1, k2, b0, b1, b2, 2)
-    return bary.dtype.type(-1.0 if nx * ex + ny * ey + nz * ez < 0 else 1.0)
+        s = _facing(tp, v, k0, k1, k2, b0, b1, b2, points, eye, nx, ny, nz)
+        cr, cg, cb = _shade_color(
+            mode, ambient, nx, ny, nz, s, light[tl, 0], light[tl, 1], light[tl, 2], ar, ag, ab
+        )
+        out_color[n, 0], out_color[n, 1], out_color[n, 2] = cr, cg, cb
+        out_normal[n, 0], out_normal[n, 1], out_normal[n, 2] = nx, ny, nz
 
 
 @njit(cache=True)
 def _shade_backward(
-    bary,
-    faces,
-    face,
-    pixel,
-    hw,
-    normals,
-    colors,
-    albedo,
-    points,
-    eye,
-    light,
-    consts,
-    grad_color,
-    grad_normal,
-    grad_bary,
-    grad_normals,
-    grad_colors,
-    grad_albedo,
-    grad_light,
-):
+    bary, faces, face, pixel, hw, normals, colors, albedo, points, eye, light, consts,
+    grad_color, grad_normal, grad_bary, grad_normals, grad_colors, grad_albedo, grad_light,
+):  # fmt: skip
     """Gradients of :func:`_shade_forward` for grad_color (N,3) and grad_normal (N,3) (0 rows:
-    zero): grad_bary (N,3)
-    and grad_albedo (N,3) written, grad_normals, grad_colors (like their inputs) and
-    grad_light (like light) accumulated into; any of the last four may have 0 rows."""
-    mode, ambient = int(consts[0]), consts[2]
+    zero): grad_bary (N,3) written, grad_normals, grad_colors (like their inputs; a table
+    of the normals' shape when colors has no rows), grad_light (like light) accumulated
+    into, grad_albedo (N,3) written unless it has 0 rows."""
     dt = bary.dtype.type
-    eps = dt(1e-20)
-    want_n, want_c = grad_normals.shape[0] > 0, grad_colors.shape[0] > 0
-    want_a, want_l = grad_albedo.shape[0] > 0, grad_light.shape[0] > 0
+    mode, gray, ambient = int(consts[0]), dt(consts[1]), dt(consts[2])
+    zero = dt(0.0)
     for n in range(bary.shape[0]):
         v = pixel[n] // hw
+        tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
+        tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         k0, k1, k2 = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
-        b = (bary[n, 0], bary[n, 1], bary[n, 2])
-        rn = v if normals.shape[0] > 1 else 0
-        x = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 0)
-        y = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 1)
-        z = _lerp(normals, rn, k0, k1, k2, b[0], b[1], b[2], 2)
-        length = math.sqrt(x * x + y * y + z * z)
-        m = max(length, eps)
-        nx, ny, nz = x / m, y / m, z / m
+        b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
+        x, y, z = _lerp3(normals, tn, k0, k1, k2, b0, b1, b2)
+        nx, ny, nz, m, length = _unit(x, y, z)
+        if colors.shape[0] > 0:
+            ar, ag, ab = _lerp3(colors, tc, k0, k1, k2, b0, b1, b2)
+        elif albedo.shape[0] > 0:
+            ar, ag, ab = albedo[n, 0], albedo[n, 1], albedo[n, 2]
+        else:
+            ar = ag = ab = gray
+        s = _facing(tp, v, k0, k1, k2, b0, b1, b2, points, eye, nx, ny, nz)
+        lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
+        gnx = gny = gnz = zero
         if grad_normal.shape[0] > 0:
             gnx, gny, gnz = grad_normal[n, 0], grad_normal[n, 1], grad_normal[n, 2]
-        else:
-            gnx = gny = gnz = dt(0.0)
-        ga = (dt(0.0), dt(0.0), dt(0.0))
-        if mode == 0:
-            ga = (grad_color[n, 0], grad_color[n, 1], grad_color[n, 2])
-        elif mode == 2:
-            gnx += dt(0.5) * grad_color[n, 0]
-            gny += dt(0.5) * grad_color[n, 1]
-            gnz += dt(0.5) * grad_color[n, 2]
-        else:
-            if colors.shape[0] > 0:
-                rc = v if colors.shape[0] > 1 else 0
-                a = (
-                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 0),
-                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 1),
-                    _lerp(colors, rc, k0, k1, k2, b[0], b[1], b[2], 2),
-                )
-            elif albedo.shape[0] > 0:
-                a = (albedo[n, 0], albedo[n, 1], albedo[n, 2])
-            else:
-                a = (consts[1], consts[1], consts[1])
-            s = _facing(n, v, k0, k1, k2, bary, points, eye, nx, ny, nz)
-            rl = v if light.shape[0] > 1 else 0
-            lx, ly, lz = light[rl, 0], light[rl, 1], light[rl, 2]
-            d = s * (nx * lx + ny * ly + nz * lz)
-            scale = ambient + (dt(1.0) - ambient) * max(d, dt(0.0))
-            gc = (grad_color[n, 0], grad_color[n, 1], grad_color[n, 2])
-            ga = (gc[0] * scale, gc[1] * scale, gc[2] * scale)
-            if d >= 0:  # clamp_min passes the gradient at its bound, as PyTorch's
-                g_d = (gc[0] * a[0] + gc[1] * a[1] + gc[2] * a[2]) * (dt(1.0) - ambient) * s
-                gnx += g_d * lx
-                gny += g_d * ly
-                gnz += g_d * lz
-                if want_l:
-                    grad_light[rl, 0] += g_d * nx
-                    grad_light[rl, 1] += g_d * ny
-                    grad_light[rl, 2] += g_d * nz
-        # n = x / max(|x|, eps)
-        if length >= eps:
-            dot = nx * gnx + ny * gny + nz * gnz
-            gx, gy, gz = (gnx - nx * dot) / m, (gny - ny * dot) / m, (gnz - nz * dot) / m
-        else:
-            gx, gy, gz = gnx / m, gny / m, gnz / m
-        if want_a:
-            grad_albedo[n, 0], grad_albedo[n, 1], grad_albedo[n, 2] = ga[0], ga[1], ga[2]
-        rc = v if colors.shape[0] > 1 else 0
-        for k in range(3):
-            row = k0 if k == 0 else (k1 if k == 1 else k2)
-            acc = normals[rn, row, 0] * gx + normals[rn, row, 1] * gy + normals[rn, row, 2] * gz
-            if want_n:
-                grad_normals[rn, row, 0] += b[k] * gx
-                grad_normals[rn, row, 1] += b[k] * gy
-                grad_normals[rn, row, 2] += b[k] * gz
-            if colors.shape[0] > 0:
-                acc += colors[rc, row, 0] * ga[0] + colors[rc, row, 1] * ga[1]
-                acc += colors[rc, row, 2] * ga[2]
-                if want_c:
-                    grad_colors[rc, row, 0] += b[k] * ga[0]
-                    grad_colors[rc, row, 1] += b[k] * ga[1]
-                    grad_colors[rc, row, 2] += b[k] * ga[2]
-            grad_bary[n, k] = acc
+        gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
+            mode, ambient, nx, ny, nz, m, length, s, lx, ly, lz, ar, ag, ab,
+            grad_color[n, 0], grad_color[n, 1], grad_color[n, 2], gnx, gny, gnz,
+        )  # fmt: skip
+        gb0 = _corner_scatter(normals, grad_normals, tn, k0, b0, gx, gy, gz)
+        gb1 = _corner_scatter(normals, grad_normals, tn, k1, b1, gx, gy, gz)
+        gb2 = _corner_scatter(normals, grad_normals, tn, k2, b2, gx, gy, gz)
+        if colors.shape[0] > 0:
+            gb0 += _corner_scatter(colors, grad_colors, tc, k0, b0, ga0, ga1, ga2)
+            gb1 += _corner_scatter(colors, grad_colors, tc, k1, b1, ga0, ga1, ga2)
+            gb2 += _corner_scatter(colors, grad_colors, tc, k2, b2, ga0, ga1, ga2)
+        grad_bary[n, 0], grad_bary[n, 1], grad_bary[n, 2] = gb0, gb1, gb2
+        if grad_albedo.shape[0] > 0:
+            grad_albedo[n, 0], grad_albedo[n, 1], grad_albedo[n, 2] = ga0, ga1, ga2
+        grad_light[tl, 0] += g_d * nx
+        grad_light[tl, 1] += g_d * ny
+        grad_light[tl, 2] += g_d * nz
 
 
 class Shade(torch.autograd.Function):
@@ -1001,10 +1071,11 @@ class Shade(torch.autograd.Function):
         g_n = bary.new_empty((0, 3)) if grad_normal is None else grad_normal.contiguous().to(dt)
         need = ctx.needs_input_grad
         grad_bary = torch.empty_like(bary)
-        grads = [
-            torch.zeros_like(t) if need[i] else t.new_empty((0, *t.shape[1:]))
-            for i, t in ((1, normals), (2, colors), (3, albedo), (5, light))
-        ]
+        # the vertex tables and the light always get a gradient table (dropped when not
+        # wanted): the kernel has no branch per table
+        grads = [torch.zeros_like(t) for t in (normals, colors)]
+        grads.append(torch.empty_like(albedo) if need[3] else albedo.new_empty((0, 3)))
+        grads.append(torch.zeros_like(light))
         _shade_backward(
             bary.numpy(),
             faces.numpy(),

@@ -116,7 +116,7 @@ class Fragments:
         return self.scatter(self.view_depth[:, None])
 
 
-def _homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
+def homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
     """(B,V,3) homogeneous pixel coordinates (X, Y, w): X/w is the column, Y/w the row."""
     h, w = resolution
     x, y, cw = pos[..., 0], pos[..., 1], pos[..., 3]
@@ -268,9 +268,7 @@ def _zbuffer(
     x0 = (anchor[:, 0] + 0.5 - w / 2.0).to(dtype)
     y0 = (anchor[:, 1] + 0.5 - h / 2.0).to(dtype)
     inv_o = inv_plane.index_select(0, owner)
-    inv_blk = torch.stack(
-        [inv_o[:, 0] * x0 + inv_o[:, 1] * y0 + inv_o[:, 2], inv_o[:, 0], inv_o[:, 1]], -1
-    )
+    inv_blk = torch.cat([inv_o, x0[:, None], y0[:, None]], -1)  # plane, anchor x, anchor y
     low = torch.iinfo(torch.int32).max * 2 + 1  # 2³² − 1
     anchor_pix = view_of.index_select(0, owner) * (h * w) + anchor[:, 1] * w + anchor[:, 0]
     tag_blk = (anchor_pix << 32) | (low - (face_idx % n_faces).index_select(0, owner))
@@ -306,13 +304,24 @@ def _zbuffer(
             iy = torch.div(rem, sx, rounding_mode="floor")
             ix = rem - iy * sx
             plane = inv_blk.index_select(0, k)
-            inv = plane[:, 0] + plane[:, 1] * ix.to(dtype) + plane[:, 2] * iy.to(dtype)
+            # (P_0·x + P_1·y) + P_2 at the pixel center itself (x, y exact: small half-integers)
+            px = plane[:, 3] + ix.to(dtype)
+            py = plane[:, 4] + iy.to(dtype)
+            inv = (plane[:, 0] * px + plane[:, 1] * py) + plane[:, 2]
             tag = tag_blk.index_select(0, k)
             pix = (tag >> 32) + iy * w + ix
             key = (inv.float().view(torch.int32).long() << 32) | (tag & _LOW32)
             key = torch.where((inv >= inv_lo) & (inv <= inv_hi), key, -1)
             keys.scatter_reduce_(0, pix, key, reduce="amax", include_self=True)
     return keys
+
+
+def check_face_indices(faces: Tensor, n_verts: int) -> None:
+    """Raise :class:`RenderError` unless every index of faces (F,3) lies in [0, n_verts)."""
+    if len(faces) and (int(faces.min()) < 0 or int(faces.max()) >= n_verts):
+        raise RenderError(
+            f"face indices must lie in [0, {n_verts}), got [{int(faces.min())}, {int(faces.max())}]"
+        )
 
 
 def cpu_kernels_for(x: Tensor, backend: Backend) -> ModuleType | None:
@@ -376,16 +385,13 @@ def rasterize(
     faces = faces.long().to(pos.device)
     b, n_verts = pos.shape[:2]
     n_faces = faces.shape[0]
-    if n_faces and (int(faces.min()) < 0 or int(faces.max()) >= n_verts):
-        raise RenderError(
-            f"face indices must lie in [0, {n_verts}), got [{int(faces.min())}, {int(faces.max())}]"
-        )
+    check_face_indices(faces, n_verts)
     h, w = int(resolution[0]), int(resolution[1])
     if h <= 0 or w <= 0:
         raise RenderError(f"resolution must be positive, got {resolution}")
     if not 1 <= max_block <= 256:
         raise RenderError(f"max_block must be in [1, 256], got {max_block}")
-    hv_verts = _homogeneous_pixels(pos, (h, w)).reshape(-1, 3)  # (B·V,3), autograd on
+    hv_verts = homogeneous_pixels(pos, (h, w)).reshape(-1, 3)  # (B·V,3), autograd on
     kernels = cpu_kernels_for(pos, backend)
     if kernels is not None:
         hv_np = hv_verts.detach().reshape(b, n_verts, 3).contiguous().numpy()
@@ -396,7 +402,6 @@ def rasterize(
                 faces.numpy(),
                 np.array([h, w], dtype=np.int64),
                 np.array([near, far, 1.0 / far, 1.0 / near], dtype=hv_np.dtype),
-                np.array(_block_sizes(max_block), dtype=np.int64),
             )
         )
     else:
@@ -670,7 +675,7 @@ def antialias(
 
     # projected vertices in pixel units (differentiable), winding and validity per face
     n_verts = pos.shape[1]
-    hv_all = _homogeneous_pixels(pos.expand(b, -1, -1), (h, w))  # (B,V,3)
+    hv_all = homogeneous_pixels(pos.expand(b, -1, -1), (h, w))  # (B,V,3)
     cw = hv_all[..., 2]
     proj = (hv_all[..., :2] / torch.where(cw > 0, cw, torch.ones_like(cw))[..., None]).reshape(
         -1, 2

@@ -10,8 +10,7 @@ through :func:`~.rasterizer.antialias`), vertex colors and texture.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -27,20 +26,46 @@ NEUTRAL_GRAY = 0.7
 """Albedo of meshes rendered without vertex colors or texture."""
 
 
-@dataclass
 class RenderOutput:
-    """Images of B views, rows from the top, float in the vertices' dtype."""
+    """Images of B views, rows from the top, float in the vertices' dtype.
 
-    rgb: Tensor
-    """(B,H,W,3) shaded color composited over the background with ``alpha``."""
-    alpha: Tensor
-    """(B,H,W,1) coverage in [0, 1] (fractional at antialiased silhouettes)."""
-    normal: Tensor
-    """(B,H,W,3) world-space unit normals (interpolated vertex normals), 0 in the background."""
-    depth: Tensor
-    """(B,H,W,1) view depth (distance along the viewing axis), 0 in the background."""
-    face_id: Tensor
-    """(B,H,W) long index of the visible face, −1 in the background."""
+    ``rgb`` and ``alpha`` are made by the render call; ``normal``, ``depth`` and
+    ``face_id`` on first access (differentiable as well: they stay on the graph of the
+    call's inputs), so a caller that needs only the color pays for nothing else.
+    """
+
+    def __init__(
+        self,
+        rgb: Tensor,
+        alpha: Tensor,
+        geometry: Callable[[], tuple[Tensor, Tensor, Tensor]],
+    ) -> None:
+        self.rgb = rgb
+        """(B,H,W,3) shaded color composited over the background with ``alpha``."""
+        self.alpha = alpha
+        """(B,H,W,1) coverage in [0, 1] (fractional at antialiased silhouettes)."""
+        self._geometry = geometry
+        self._images: tuple[Tensor, Tensor, Tensor] | None = None
+
+    def _geometry_images(self) -> tuple[Tensor, Tensor, Tensor]:
+        if self._images is None:
+            self._images = self._geometry()
+        return self._images
+
+    @property
+    def normal(self) -> Tensor:
+        """(B,H,W,3) world-space unit normals (interpolated vertex normals), 0 in the background."""
+        return self._geometry_images()[0]
+
+    @property
+    def depth(self) -> Tensor:
+        """(B,H,W,1) view depth (distance along the viewing axis), 0 in the background."""
+        return self._geometry_images()[1]
+
+    @property
+    def face_id(self) -> Tensor:
+        """(B,H,W) long index of the visible face, −1 in the background."""
+        return self._geometry_images()[2]
 
 
 def _per_view(x: Tensor, batch: int, what: str, trailing: int) -> Tensor:
@@ -120,21 +145,7 @@ def render(
 
     pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
     use_nvdiffrast = backend == "auto" and nvdiffrast_backend.available(pos)
-    if use_nvdiffrast:
-        frags = nvdiffrast_backend.rasterize(pos, faces, (h, w))
-    else:
-        frags = raster.rasterize(
-            pos,
-            faces,
-            (h, w),
-            near=cams.near,
-            far=cams.far,
-            derivatives=texture is not None,
-            backend=backend,
-        )
-
     kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
-    normals = vertex_normals(verts, faces)
     colors = None
     if texture is None and vertex_colors is not None:
         colors = _per_view(
@@ -143,9 +154,6 @@ def render(
         if colors.shape[1:] != (verts.shape[1], 3):
             raise RenderError(f"vertex_colors must be (V,3) or (B,V,3), got {tuple(colors.shape)}")
         colors = colors.to(verts.dtype)
-    albedo = None
-    if texture is not None:
-        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
     to_light = None
     if shading == "lambert":
         if not 0.0 <= ambient <= 1.0:
@@ -158,6 +166,103 @@ def render(
             to_light = torch.nn.functional.normalize(
                 _per_view(ld, batch, "light_direction", 1), dim=-1
             )
+    bg = _background(background, verts, batch, (h, w))
+    if kernels is not None and texture is None:
+        raster.check_face_indices(faces, verts.shape[1])
+        rgb, alpha, geometry = _render_compiled(
+            kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias
+        )
+    else:
+        rgb, alpha, geometry = _render_fragments(
+            kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
+            uvs, uv_faces, texture, use_nvdiffrast, backend,
+        )  # fmt: skip
+    if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
+        # nothing visible: keep the images on the graph so backward() gives zero gradients
+        zero = 0.0 * pos.sum()
+        rgb, alpha = rgb + zero, alpha + zero
+    return RenderOutput(rgb, alpha, geometry)
+
+
+def _shade_consts(shading: str, ambient: float, kernels) -> Tensor:
+    """(3,) float64 shading mode code, neutral gray and ambient for the compiled kernels."""
+    return torch.tensor([kernels.SHADE_MODES[shading], NEUTRAL_GRAY, ambient], dtype=torch.float64)
+
+
+def _render_compiled(
+    kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias
+) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
+    """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
+    (:class:`.cpu_render_pass.RenderPass`): no fragment arrays, no intermediate images."""
+    from textmesh4d.render.cpu_render_pass import RenderPass
+
+    batch, (h, w) = len(cams), cams.resolution
+    n_verts = verts.shape[1]
+    hv = raster.homogeneous_pixels(pos, (h, w))  # (B,V,3), autograd on
+    normals = vertex_normals(verts, faces)
+    if antialias and len(faces):
+        topology = torch.from_numpy(kernels.edge_topology(faces.contiguous().numpy(), n_verts))
+    else:
+        topology = torch.full_like(faces, -1)
+    near, far = cams.near, cams.far
+    image, face_id = RenderPass.apply(
+        hv,
+        normals,
+        verts.new_empty((0, n_verts, 3)) if colors is None else colors,
+        verts.new_zeros((1, 3)) if to_light is None else to_light,
+        bg,
+        faces,
+        topology,
+        verts,
+        cams.eye,
+        torch.tensor([near, far, 1.0 / far, 1.0 / near], dtype=verts.dtype),
+        _shade_consts(shading, ambient, kernels),
+        (h, w),
+        antialias,
+        32,
+    )
+
+    def geometry() -> tuple[Tensor, Tensor, Tensor]:
+        flat = face_id.reshape(-1)
+        pixel = (flat >= 0).nonzero().squeeze(1)
+        face = flat.index_select(0, pixel).long()
+        bary, depth = kernels.Barycentrics.apply(hv, faces, face, pixel, (h, w))
+        corners = faces.index_select(0, face)
+        if normals.shape[0] > 1:  # per-view normals: rows of view b start at b·V
+            corners = corners + (torch.div(pixel, h * w, rounding_mode="floor") * n_verts)[:, None]
+        normal = torch.nn.functional.normalize(
+            kernels.interpolate_values(bary, normals.reshape(-1, 3), corners), dim=-1, eps=1e-20
+        )
+        images = kernels.GeometryImage.apply(normal, depth, pixel, (batch, h, w))
+        return images[..., :3], images[..., 3:], face_id.long()
+
+    return image[..., :3], image[..., 3:], geometry
+
+
+def _render_fragments(
+    kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
+    uvs, uv_faces, texture, use_nvdiffrast, backend,
+) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:  # fmt: skip
+    """rgb, alpha and the geometry images through :class:`~.rasterizer.Fragments`: the
+    PyTorch path on any device, nvdiffrast on CUDA, and textured meshes on CPU (per-fragment
+    kernels of :mod:`.cpu_kernels`)."""
+    batch, (h, w) = len(cams), cams.resolution
+    if use_nvdiffrast:
+        frags = nvdiffrast_backend.rasterize(pos, faces, (h, w))
+    else:
+        frags = raster.rasterize(
+            pos,
+            faces,
+            (h, w),
+            near=cams.near,
+            far=cams.far,
+            derivatives=texture is not None,
+            backend=backend,
+        )
+    normals = vertex_normals(verts, faces)
+    albedo = None
+    if texture is not None:
+        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
     if kernels is not None:
         # interpolation, normalization and shading fused per fragment
         empty = verts.new_empty((0, verts.shape[1], 3))
@@ -172,22 +277,16 @@ def render(
             frags.face,
             frags.pixel,
             cams.eye,
-            torch.tensor(
-                [kernels.SHADE_MODES[shading], NEUTRAL_GRAY, ambient], dtype=torch.float64
-            ),
+            _shade_consts(shading, ambient, kernels),
             h * w,
         )
+        # rgb and alpha in one scatter over the background (alpha is binary before antialiasing)
+        image = kernels.Composite.apply(color, frags.pixel, bg)
+        geometry = kernels.GeometryImage.apply(normal, frags.view_depth, frags.pixel, (batch, h, w))
     else:
         color, normal = _shade_fragments(
             frags, faces, verts, normals, colors, albedo, cams, to_light, shading, ambient, backend
         )
-
-    # rgb and alpha in one scatter over the background (alpha is binary before antialiasing)
-    bg = _background(background, verts, batch, (h, w))
-    if kernels is not None:
-        image = kernels.Composite.apply(color, frags.pixel, bg)
-        geometry = kernels.GeometryImage.apply(normal, frags.view_depth, frags.pixel, (batch, h, w))
-    else:
         ones = torch.ones_like(frags.view_depth)[:, None]
         image = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1).reshape(-1, 4)
         image = image.index_put(
@@ -199,17 +298,11 @@ def render(
             image = nvdiffrast_backend.antialias(image, frags, pos, faces)
         else:
             image = raster.antialias(image, frags, pos, faces, backend=backend)
-    rgb, alpha = image[..., :3], image[..., 3:]
-    if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
-        # nothing visible: keep the images on the graph so backward() gives zero gradients
-        zero = 0.0 * pos.sum()
-        rgb, alpha = rgb + zero, alpha + zero
-    return RenderOutput(
-        rgb=rgb,
-        alpha=alpha,
-        normal=geometry[..., :3],
-        depth=geometry[..., 3:],
-        face_id=frags.face_id,
+    face_id = frags.face_id
+    return (
+        image[..., :3],
+        image[..., 3:],
+        lambda: (geometry[..., :3], geometry[..., 3:], face_id),
     )
 
 
