@@ -186,3 +186,91 @@ def test_fused_shading_equals_the_torch_path_with_gradients(shading, albedo):
         torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
     if shading == "lambert":  # the light's gradient arrives and is not trivially zero
         assert results["torch"][5].abs().max() > 1e-6
+
+
+def test_compiled_vertex_normals_equal_the_torch_reference_with_gradients():
+    from textmesh4d.render import cpu_kernels
+    from textmesh4d.render.shading import vertex_normals
+
+    v, f = torus(12, 8, 0.6, 0.25)
+    g = torch.Generator().manual_seed(2)
+    # two views of a wobbled torus, plus a vertex no face uses (a zero normal)
+    verts = v.double() + 0.03 * torch.randn(2, *v.shape, dtype=torch.float64, generator=g)
+    verts = torch.cat([verts, torch.ones(2, 1, 3, dtype=torch.float64)], 1)
+    weights = torch.randn(verts.shape, dtype=torch.float64, generator=g)
+    results = []
+    for fn in (vertex_normals, cpu_kernels.VertexNormals.apply):
+        x = verts.clone().requires_grad_(True)
+        n = fn(x, f)
+        (n * weights).sum().backward()
+        results.append((n.detach(), x.grad))
+    torch.testing.assert_close(results[1], results[0], rtol=1e-9, atol=1e-12)
+    assert torch.equal(results[1][0][:, -1], torch.zeros(2, 3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_backface_culling_keeps_closed_meshes_and_drops_faces_seen_from_behind(backend):
+    from textmesh4d.render import render
+
+    for v, f in (uv_sphere(17, 30, radius=0.8), icosphere(2, 0.7)):
+        cams = Cameras.orbit(
+            torch.tensor([10.0, -40.0, 80.0]),
+            torch.tensor([0.0, 120.0, 250.0]),
+            2.5,
+            40.0,
+            (31, 37),
+        )
+        both = render(v, f, cams, backend=backend)
+        culled = render(v, f, cams, backend=backend, cull_backfaces=True)
+        assert (both.face_id >= 0).any()
+        assert torch.equal(culled.face_id, both.face_id)  # a closed mesh seen from outside
+        torch.testing.assert_close(culled.rgb, both.rgb)
+    # one triangle, counter-clockwise toward the camera, then wound the other way
+    tri = torch.tensor([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.0, 0.5, 0.0]])
+    cam = Cameras.look_at(torch.tensor([[0.0, 0.0, 2.0]]), (0.0, 0.0, 0.0), fov_deg=50.0)
+    front, back = torch.tensor([[0, 1, 2]]), torch.tensor([[0, 2, 1]])
+    seen = render(tri, front, cam, backend=backend, cull_backfaces=True).alpha.sum()
+    assert seen > 100
+    assert render(tri, back, cam, backend=backend, cull_backfaces=True).alpha.sum() == 0
+    assert render(tri, back, cam, backend=backend).alpha.sum() == seen
+
+
+def test_culled_face_ids_equal_the_torch_path_bit_for_bit():
+    for name, pos, faces, cams in _scenes():
+        res = cams.resolution
+        kw = {"near": cams.near, "far": cams.far, "cull_backfaces": True}
+        ref = rasterize(pos, faces, res, backend="torch", **kw)
+        fast = rasterize(pos, faces, res, backend="numba", **kw)
+        assert torch.equal(fast.face_id, ref.face_id), name
+
+
+@pytest.mark.parametrize("antialias", [False, True])
+def test_one_pass_render_equals_the_torch_path_without_antialiasing_and_culled(antialias):
+    """The one-pass compiled render (vertex colors, per-view meshes) with antialiasing off and
+    on, back faces culled, against the PyTorch path: images, alpha and gradients."""
+    v, f = torus(20, 10, 0.6, 0.25)
+    cams = Cameras.orbit(
+        torch.tensor([35.0, -20.0, 70.0]), torch.tensor([10.0, 150.0, 300.0]), 2.2, 45.0, (27, 33)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(9)
+    wobble = 0.03 * torch.randn(3, *v.shape, dtype=torch.float64, generator=g)
+    colors = torch.rand(v.shape[0], 3, dtype=torch.float64, generator=g)
+
+    def make_inputs():
+        return {
+            "vertices": (v.double() + wobble).requires_grad_(True),
+            "vertex_colors": colors.clone().requires_grad_(True),
+        }
+
+    results = _render_both(
+        make_inputs,
+        faces=f,
+        cameras=cams,
+        shading="lambert",
+        antialias=antialias,
+        cull_backfaces=True,
+    )
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    fractional = ((results["numba"][1] % 1) != 0).sum()
+    assert (fractional > 0) == antialias

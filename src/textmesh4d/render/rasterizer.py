@@ -219,6 +219,7 @@ def _zbuffer(
     far: float,
     max_block: int,
     chunk_elements: int,
+    cull_backfaces: bool = False,
 ) -> Tensor:
     """(B·H·W,) int64 keys ``inverse_depth_bits << 32 | (2³² − 1 − face)``, max-reduced (empty: −1).
 
@@ -226,7 +227,8 @@ def _zbuffer(
     Edge functions are linear here, ``D_i = E_i0·x + E_i1·y + E_i2`` with ``E_i = h_j × h_k``
     in coordinates centered on the image (small products), evaluated separably per block
     (a column part plus a row part). A shared edge has exactly negated E and so exactly
-    negated D in its two faces: no pixel falls through the crack.
+    negated D in its two faces: no pixel falls through the crack. ``cull_backfaces`` drops
+    faces in front of the eye that wind clockwise in the image (det > 0: seen from behind).
     """
     h, w = resolution
     device, dtype = hv.device, hv.dtype
@@ -246,7 +248,10 @@ def _zbuffer(
     e_1 = torch.stack([cx[j[i]] * cy[k[i]] - cy[j[i]] * cx[k[i]] for i in range(3)])  # constant
     det = cx[0] * e_x[0] + cy[0] * e_y[0] + cw[0] * e_1[0]
     finite = torch.isfinite(e_x).all(0) & torch.isfinite(e_y).all(0) & torch.isfinite(e_1).all(0)
-    keep = ((det != 0) & finite).nonzero().squeeze(1)
+    drawn = (det != 0) & finite
+    if cull_backfaces:
+        drawn &= ~((det > 0) & (cw > 0).all(0))
+    keep = drawn.nonzero().squeeze(1)
     if len(keep) == 0:
         return keys
     box, face_idx, det = (
@@ -355,6 +360,7 @@ def rasterize(
     near: float = 0.01,
     far: float = 100.0,
     derivatives: bool = False,
+    cull_backfaces: bool = False,
     max_block: int = 16,
     chunk_elements: int = 1 << 22,
     backend: Backend = "auto",
@@ -365,7 +371,9 @@ def rasterize(
     (V,4) for one view. faces: (F,3) long. resolution: (H, W); image row 0 is the top
     (NDC y = +1). Pixels whose surface point has view depth outside [near, far] are not
     drawn; faces entirely behind the eye, degenerate faces and faces that cover no pixel
-    center are dropped. Both windings are drawn (no back-face culling).
+    center are dropped. Both windings are drawn unless ``cull_backfaces``, which drops the
+    faces seen from behind (counter-clockwise faces, OpenGL's front, are kept; faces that
+    straddle the eye plane are always drawn).
 
     ``derivatives`` also computes the screen-space derivatives of the barycentrics (for
     mip-mapped texturing). ``max_block`` (pixels per side) and ``chunk_elements`` bound the
@@ -401,7 +409,9 @@ def rasterize(
                 hv_np,
                 faces.numpy(),
                 np.array([h, w], dtype=np.int64),
-                np.array([near, far, 1.0 / far, 1.0 / near], dtype=hv_np.dtype),
+                np.array(
+                    [near, far, 1.0 / far, 1.0 / near, float(cull_backfaces)], dtype=hv_np.dtype
+                ),
             )
         )
     else:
@@ -409,7 +419,9 @@ def rasterize(
             hv_faces = (
                 hv_verts.reshape(b, n_verts, 3).index_select(1, faces.reshape(-1)).reshape(-1, 3, 3)
             )
-        keys = _zbuffer(hv_faces, b, n_faces, (h, w), near, far, max_block, chunk_elements)
+        keys = _zbuffer(
+            hv_faces, b, n_faces, (h, w), near, far, max_block, chunk_elements, cull_backfaces
+        )
         del hv_faces
         pixel = (keys >= 0).nonzero().squeeze(1)
         face = _LOW32 - (keys.index_select(0, pixel) & _LOW32)

@@ -105,6 +105,7 @@ def render(
     light_direction: Tensor | Sequence[float] | None = None,
     ambient: float = 0.3,
     antialias: bool = True,
+    cull_backfaces: bool = False,
     backend: Backend = "auto",
 ) -> RenderOutput:
     """Render a triangle mesh from B cameras.
@@ -120,7 +121,11 @@ def render(
     two-sided; the light shines from the camera when light_direction is None, else from the
     world-space direction light_direction (3,) or (B,3), pointing toward the light), or
     ``"normal"`` (world normals as (n + 1)/2). antialias: blend silhouette edges
-    analytically (gives gradients w.r.t. silhouette vertex positions).
+    analytically (gives gradients w.r.t. silhouette vertex positions). cull_backfaces:
+    skip faces seen from behind (clockwise on screen; meshes wound counter-clockwise seen
+    from outside, as OpenGL and glTF): the same images for closed meshes seen from outside,
+    in about half the rasterization time; leave it off for open surfaces (a flag, a cloth),
+    whose back sides are seen.
 
     backend: ``"auto"`` uses nvdiffrast for CUDA tensors when it imports, the compiled CPU
     kernels (numba) for CPU tensors when numba imports, and the PyTorch rasterizer
@@ -144,7 +149,8 @@ def render(
     h, w = cams.resolution
 
     pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
-    use_nvdiffrast = backend == "auto" and nvdiffrast_backend.available(pos)
+    # nvdiffrast draws both windings: culling takes our own path
+    use_nvdiffrast = backend == "auto" and not cull_backfaces and nvdiffrast_backend.available(pos)
     kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
     colors = None
     if texture is None and vertex_colors is not None:
@@ -170,12 +176,13 @@ def render(
     if kernels is not None and texture is None:
         raster.check_face_indices(faces, verts.shape[1])
         rgb, alpha, geometry = _render_compiled(
-            kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias
-        )
+            kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
+            cull_backfaces,
+        )  # fmt: skip
     else:
         rgb, alpha, geometry = _render_fragments(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-            uvs, uv_faces, texture, use_nvdiffrast, backend,
+            cull_backfaces, uvs, uv_faces, texture, use_nvdiffrast, backend,
         )  # fmt: skip
     if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
         # nothing visible: keep the images on the graph so backward() gives zero gradients
@@ -190,22 +197,20 @@ def _shade_consts(shading: str, ambient: float, kernels) -> Tensor:
 
 
 def _render_compiled(
-    kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias
+    kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias, cull
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
     """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
-    (:class:`.cpu_render_pass.RenderPass`): no fragment arrays, no intermediate images."""
-    from textmesh4d.render.cpu_render_pass import RenderPass
-
+    (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
     batch, (h, w) = len(cams), cams.resolution
     n_verts = verts.shape[1]
     hv = raster.homogeneous_pixels(pos, (h, w))  # (B,V,3), autograd on
-    normals = vertex_normals(verts, faces)
+    normals = kernels.VertexNormals.apply(verts, faces)
     if antialias and len(faces):
         topology = torch.from_numpy(kernels.edge_topology(faces.contiguous().numpy(), n_verts))
     else:
         topology = torch.full_like(faces, -1)
     near, far = cams.near, cams.far
-    image, face_id = RenderPass.apply(
+    rgb, alpha, face_id = kernels.RenderPass.apply(
         hv,
         normals,
         verts.new_empty((0, n_verts, 3)) if colors is None else colors,
@@ -215,7 +220,7 @@ def _render_compiled(
         topology,
         verts,
         cams.eye,
-        torch.tensor([near, far, 1.0 / far, 1.0 / near], dtype=verts.dtype),
+        torch.tensor([near, far, 1.0 / far, 1.0 / near, float(cull)], dtype=verts.dtype),
         _shade_consts(shading, ambient, kernels),
         (h, w),
         antialias,
@@ -236,12 +241,12 @@ def _render_compiled(
         images = kernels.GeometryImage.apply(normal, depth, pixel, (batch, h, w))
         return images[..., :3], images[..., 3:], face_id.long()
 
-    return image[..., :3], image[..., 3:], geometry
+    return rgb, alpha, geometry
 
 
 def _render_fragments(
     kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-    uvs, uv_faces, texture, use_nvdiffrast, backend,
+    cull, uvs, uv_faces, texture, use_nvdiffrast, backend,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:  # fmt: skip
     """rgb, alpha and the geometry images through :class:`~.rasterizer.Fragments`: the
     PyTorch path on any device, nvdiffrast on CUDA, and textured meshes on CPU (per-fragment
@@ -257,9 +262,14 @@ def _render_fragments(
             near=cams.near,
             far=cams.far,
             derivatives=texture is not None,
+            cull_backfaces=cull,
             backend=backend,
         )
-    normals = vertex_normals(verts, faces)
+    normals = (
+        vertex_normals(verts, faces)
+        if kernels is None
+        else kernels.VertexNormals.apply(verts, faces)
+    )
     albedo = None
     if texture is not None:
         albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
