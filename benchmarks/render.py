@@ -22,6 +22,7 @@ threads, so memory is per case. Times are medians of ``--repeats`` runs after a 
     python benchmarks/render.py --json out.json
     python benchmarks/render.py --device cuda    # CUDA, when present
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
+    python benchmarks/render.py --cull-backfaces # ours without faces seen from behind, as DEODR
 """
 
 from __future__ import annotations
@@ -87,6 +88,7 @@ def _worker(
     repeats: int,
     device: str,
     backend: str = "auto",
+    cull: bool = False,
 ) -> dict:
     import torch
 
@@ -104,7 +106,13 @@ def _worker(
         def forward():
             with torch.no_grad():
                 render(
-                    vertices, faces, cams, vertex_colors=colors, shading="lambert", backend=backend
+                    vertices,
+                    faces,
+                    cams,
+                    vertex_colors=colors,
+                    shading="lambert",
+                    cull_backfaces=cull,
+                    backend=backend,
                 )
 
         grad = torch.rand(
@@ -114,7 +122,15 @@ def _worker(
         def forward_backward():
             v = vertices.clone().requires_grad_(True)
             c = colors.clone().requires_grad_(True)
-            out = render(v, faces, cams, vertex_colors=c, shading="lambert", backend=backend)
+            out = render(
+                v,
+                faces,
+                cams,
+                vertex_colors=c,
+                shading="lambert",
+                cull_backfaces=cull,
+                backend=backend,
+            )
             out.rgb.backward(grad)
 
         sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
@@ -165,6 +181,7 @@ def _worker(
         "batch": batch,
         "device": device,
         "backend": backend if method == "ours" else "deodr",
+        "cull_backfaces": cull if method == "ours" else True,
         "forward_ms_per_frame": 1000.0 * t_fwd / batch,
         "forward_backward_ms_per_frame": 1000.0 * t_both / batch,
         "peak_mib": peak,
@@ -182,7 +199,7 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
         str(batch),
     ]
     cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
-    cmd += ["--backend", args.backend]
+    cmd += ["--backend", args.backend] + (["--cull-backfaces"] if args.cull_backfaces else [])
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -217,6 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="our renderer's backend (auto: numba on CPU when importable)",
     )
+    parser.add_argument(
+        "--cull-backfaces",
+        action="store_true",
+        help="our renderer skips faces seen from behind, as DEODR does by default",
+    )
     parser.add_argument("--no-deodr", action="store_true", help="skip DEODR even when installed")
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -235,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.repeats,
                     args.device,
                     args.backend,
+                    args.cull_backfaces,
                 )
             )
         )
@@ -253,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         f" | {'DEODR fwd':>9} {'DEODR f+b':>9} | {'fwd ratio':>9} {'f+b ratio':>9}"
     )
     print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"{args.threads} thread(s), device {args.device}, backend {args.backend}")  # fmt: skip
+          f"{args.threads} thread(s), device {args.device}, backend {args.backend}, "
+          f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}")  # fmt: skip
     print(header)
     print("-" * len(header))
     for target, res, batch in cases:
@@ -295,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
                 "threads": args.threads,
                 "device": args.device,
                 "backend": args.backend,
+                "cull_backfaces": args.cull_backfaces,
                 "cases": rows,
             },
         )

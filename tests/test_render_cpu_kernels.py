@@ -274,3 +274,39 @@ def test_one_pass_render_equals_the_torch_path_without_antialiasing_and_culled(a
         torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
     fractional = ((results["numba"][1] % 1) != 0).sum()
     assert (fractional > 0) == antialias
+
+
+def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():
+    """A texture seen smaller than its texels (trilinear between mip levels, fractional level
+    weights) through the one-pass kernel, and with uvs that want a gradient (the fragment
+    path), against the PyTorch path: images and gradients w.r.t. vertices and texture."""
+    v, f = uv_sphere(13, 24, radius=0.7)
+    cams = Cameras.orbit(
+        torch.tensor([15.0, -25.0]), torch.tensor([40.0, 210.0]), 2.4, 45.0, (19, 21)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(4)
+    uvs = torch.rand(v.shape[0], 2, dtype=torch.float64, generator=g) * 3.0  # wraps (repeat)
+    tex = torch.rand(2, 64, 48, 3, dtype=torch.float64, generator=g)  # one texture per view
+
+    for uv_grad in (False, True):
+
+        def make_inputs(uv_grad=uv_grad):
+            return {
+                "vertices": v.double().clone().requires_grad_(True),
+                "uvs": uvs.clone().requires_grad_(uv_grad),
+                "texture": tex.clone().requires_grad_(True),
+            }
+
+        results = _render_both(make_inputs, faces=f, cameras=cams, shading="lambert")
+        for ref, fast in zip(results["torch"], results["numba"], strict=True):
+            torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+        assert results["torch"][-1].abs().sum() > 0  # the texture's gradient arrives
+    # the footprints span several texels: the lookups blend two mip levels
+    from textmesh4d.render.rasterizer import interpolate_fragments
+
+    pos = cams.transform_points(v.double().expand(2, -1, -1))
+    frags = rasterize(pos, f, cams.resolution, derivatives=True)
+    _, uv_dc, uv_dr = interpolate_fragments(uvs, frags, f, derivatives=True)
+    scale = torch.tensor([48.0, 64.0], dtype=torch.float64)
+    lod = torch.log2(torch.maximum((uv_dc * scale).norm(dim=-1), (uv_dr * scale).norm(dim=-1)))
+    assert ((lod > 1.2) & (lod % 1 > 0.1) & (lod % 1 < 0.9)).float().mean() > 0.5

@@ -949,6 +949,150 @@ def _corner_scatter(table, grad_table, t, row, bk, gx, gy, gz):
     return table[t, row, 0] * gx + table[t, row, 1] * gy + table[t, row, 2] * gz
 
 
+@njit(cache=True, inline="always")
+def _screen_derivatives(hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2):
+    """The barycentrics' derivatives per pixel step right (3) and down (3), as the PyTorch
+    path: ``dD_i/dc = w_k·Y'_j − w_j·Y'_k``, ``dD_i/dr = w_j·X'_k − w_k·X'_j`` (shifted
+    corners), then ``(dD − b·ΣdD) / ΣD``."""
+    w0, w1, w2 = hv[v, a, 2], hv[v, b, 2], hv[v, k, 2]
+    c0, c1, c2 = w2 * y1 - w1 * y2, w0 * y2 - w2 * y0, w1 * y0 - w0 * y1
+    r0, r1, r2 = w1 * x2 - w2 * x1, w2 * x0 - w0 * x2, w0 * x1 - w1 * x0
+    s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
+    sc, sr = c0 + c1 + c2, r0 + r1 + r2
+    return (
+        (c0 - b0 * sc) / s,
+        (c1 - b1 * sc) / s,
+        (c2 - b2 * sc) / s,
+        (r0 - b0 * sr) / s,
+        (r1 - b1 * sr) / s,
+        (r2 - b2 * sr) / s,
+    )
+
+
+@njit(cache=True, inline="always")
+def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
+    """(u, v) of texture coordinates uvs (T,2) rows c0, c1, c2 weighted by b0, b1, b2."""
+    return (
+        b0 * uvs[c0, 0] + b1 * uvs[c1, 0] + b2 * uvs[c2, 0],
+        b0 * uvs[c0, 1] + b1 * uvs[c1, 1] + b2 * uvs[c2, 1],
+    )
+
+
+@njit(cache=True, inline="always")
+def _bilinear(texels, levels, lv, tv, u, v):
+    """Bilinear lookup at (u, v) in level lv of texture view tv (wrap: repeat), as
+    ``rasterizer.texture``: (r, g, b, fx, fy, the four texel rows (x0,y0), (x1,y0),
+    (x0,y1), (x1,y1), level width, level height). texels (R,3), levels (L,3) from
+    ``rasterizer.mip_levels``."""
+    offset, lh, lw = levels[lv, 0], levels[lv, 1], levels[lv, 2]
+    dt = type(u)
+    x = u * dt(lw) - dt(0.5)
+    y = (dt(1.0) - v) * dt(lh) - dt(0.5)
+    xf, yf = math.floor(x), math.floor(y)
+    fx, fy = x - xf, y - yf
+    xa, ya = int(xf) % lw, int(yf) % lh
+    xb, yb = (xa + 1) % lw, (ya + 1) % lh
+    base = offset + tv * lh * lw
+    q00, q10 = base + ya * lw + xa, base + ya * lw + xb
+    q01, q11 = base + yb * lw + xa, base + yb * lw + xb
+    gx, gy = dt(1.0) - fx, dt(1.0) - fy
+    out0 = (texels[q00, 0] * gx + texels[q10, 0] * fx) * gy + (
+        texels[q01, 0] * gx + texels[q11, 0] * fx
+    ) * fy
+    out1 = (texels[q00, 1] * gx + texels[q10, 1] * fx) * gy + (
+        texels[q01, 1] * gx + texels[q11, 1] * fx
+    ) * fy
+    out2 = (texels[q00, 2] * gx + texels[q10, 2] * fx) * gy + (
+        texels[q01, 2] * gx + texels[q11, 2] * fx
+    ) * fy
+    return out0, out1, out2, fx, fy, q00, q10, q01, q11, lw, lh
+
+
+@njit(cache=True, inline="always")
+def _mip_choice(levels, wt, ht, udc, vdc, udr, vdr):
+    """(lower level, weight of the upper one) of the trilinear lookup, as ``rasterizer.texture``:
+    level log2 of the larger screen footprint in level-0 texels, clamped to the pyramid."""
+    n_levels = levels.shape[0]
+    fp = max(
+        math.sqrt((udc * wt) ** 2 + (vdc * ht) ** 2), math.sqrt((udr * wt) ** 2 + (vdr * ht) ** 2)
+    )
+    lod = min(max(math.log2(max(fp, type(udc)(1e-12))), type(udc)(0.0)), type(udc)(n_levels - 1))
+    lo = min(int(math.floor(lod)), n_levels - 2)
+    return lo, lod - type(udc)(lo)
+
+
+@njit(cache=True, inline="always")
+def _bilinear_backward(texels, grad_texels, q00, q10, q01, q11, fx, fy, wgt, ga0, ga1, ga2):
+    """Scatter the albedo gradient ga (weight wgt of this level) into grad_texels and return
+    its gradient w.r.t. fx and fy."""
+    gx, gy = type(fx)(1.0) - fx, type(fx)(1.0) - fy
+    g_fx = type(fx)(0.0)
+    g_fy = type(fx)(0.0)
+    for ch in range(3):
+        g = wgt * (ga0 if ch == 0 else (ga1 if ch == 1 else ga2))
+        t00, t10, t01, t11 = texels[q00, ch], texels[q10, ch], texels[q01, ch], texels[q11, ch]
+        grad_texels[q00, ch] += g * gx * gy
+        grad_texels[q10, ch] += g * fx * gy
+        grad_texels[q01, ch] += g * gx * fy
+        grad_texels[q11, ch] += g * fx * fy
+        g_fx += g * ((t10 - t00) * gy + (t11 - t01) * fy)
+        g_fy += g * ((t01 * gx + t11 * fx) - (t00 * gx + t10 * fx))
+    return g_fx, g_fy
+
+
+@njit(cache=True, inline="always")
+def _texture_albedo_at(
+    hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
+    x0, x1, x2, y0, y1, y2, b0, b1, b2,
+):  # fmt: skip
+    """Albedo (3) of a fragment from the texture (trilinear when levels has more than one
+    row, as ``rasterizer.texture`` with the screen derivatives), and what its backward needs:
+    (u, v, lower level, weight of the upper one)."""
+    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
+    tu, tw = _uv_lerp(uvs, c0, c1, c2, b0, b1, b2)
+    lo, frac = 0, type(tu)(0.0)
+    if levels.shape[0] > 1:
+        d0c, d1c, d2c, d0r, d1r, d2r = _screen_derivatives(
+            hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2
+        )
+        udc, vdc = _uv_lerp(uvs, c0, c1, c2, d0c, d1c, d2c)
+        udr, vdr = _uv_lerp(uvs, c0, c1, c2, d0r, d1r, d2r)
+        lo, frac = _mip_choice(levels, tex_size[0], tex_size[1], udc, vdc, udr, vdr)
+    r0, g0, bl0 = _bilinear(texels, levels, lo, t_view, tu, tw)[:3]
+    if levels.shape[0] == 1:
+        return r0, g0, bl0, tu, tw, lo, frac
+    r1, g1, bl1 = _bilinear(texels, levels, lo + 1, t_view, tu, tw)[:3]
+    one = type(tu)(1.0)
+    return (
+        r0 * (one - frac) + r1 * frac,
+        g0 * (one - frac) + g1 * frac,
+        bl0 * (one - frac) + bl1 * frac,
+        tu,
+        tw,
+        lo,
+        frac,
+    )
+
+
+@njit(cache=True, inline="always")
+def _texture_backward_at(texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2):
+    """Scatter the albedo gradient into grad_texels; return the gradient w.r.t. (u, v)."""
+    one = type(tu)(1.0)
+    g_u = g_v = type(tu)(0.0)
+    n_used = 1 if levels.shape[0] == 1 else 2
+    for step in range(n_used):
+        wgt = one if n_used == 1 else (one - frac if step == 0 else frac)
+        _, _, _, fx, fy, q00, q10, q01, q11, lw, lh = _bilinear(
+            texels, levels, lo + step, t_view, tu, tw
+        )
+        g_fx, g_fy = _bilinear_backward(
+            texels, grad_texels, q00, q10, q01, q11, fx, fy, wgt, ga0, ga1, ga2
+        )
+        g_u += g_fx * type(tu)(lw)
+        g_v -= g_fy * type(tu)(lh)
+    return g_u, g_v
+
+
 @njit(cache=True)
 def _shade_forward(
     bary, faces, face, pixel, hw, normals, colors, albedo, points, eye, light, consts,
@@ -1279,6 +1423,15 @@ class VertexNormals(torch.autograd.Function):
 
 
 @njit(cache=True)
+def _texture_views(texels, levels):
+    """Number of texture views in texels (R,3) with levels (L,3) (1 when there is no texture)."""
+    total = 0
+    for lv in range(levels.shape[0]):
+        total += levels[lv, 1] * levels[lv, 2]
+    return max(texels.shape[0] // max(total, 1), 1)
+
+
+@njit(cache=True)
 def _project(hv):
     """(proj (B,V,2), cw (B,V)): vertices in pixels (X/w, Y/w; X, Y where w ≤ 0) and clip w."""
     n_views, n_verts = hv.shape[0], hv.shape[1]
@@ -1295,7 +1448,7 @@ def _project(hv):
 @njit(cache=True)
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
-    topology, max_walk, antialias, rgb, alpha, face_id,
+    topology, max_walk, antialias, uvs, uv_faces, texels, levels, tex_size, rgb, alpha, face_id,
 ):  # fmt: skip
     """Render B views into rgb (B·H·W, 3) and alpha (B·H·W,) (antialiased) and face_id
     (B,H,W) int32 (−1 empty); returns the blended silhouette pairs (M,4) int64 (rows as
@@ -1306,7 +1459,9 @@ def _render_forward(
     int64 (H, W); consts (4,) near, far, 1/far, 1/near; normals, points (B|1,V,3); colors
     (B|1,V,3) vertex colors or (0,V,3) for the constant gray; eye (B,3); light (B|1,3);
     shade (3,) float64: mode, gray, ambient (:func:`.cpu_kernels._shade_color`); background
-    (B,H,W,3); antialias: whether to blend silhouettes.
+    (B,H,W,3); antialias: whether to blend silhouettes. A texture, when uv_faces (F,3) has
+    rows, gives the albedo: uvs (T,2), texels (R,3) and levels (L,3) of
+    ``rasterizer.mip_levels`` with R/Σ level sizes views, tex_size (2,) level 0's (W, H).
     """
     n_views, n_faces = hv.shape[0], faces.shape[0]
     h, w = resolution[0], resolution[1]
@@ -1330,9 +1485,12 @@ def _render_forward(
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
     half = dt(0.5)
     has_colors = colors.shape[0] > 0
+    has_texture = uv_faces.shape[0] > 0
+    n_tex_views = _texture_views(texels, levels)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
+        t_view = min(v, n_tex_views - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         for f in range(n_faces):
             valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
@@ -1358,6 +1516,11 @@ def _render_forward(
                     ar = ag = ab = gray
                     if has_colors:
                         ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
+                    elif has_texture:
+                        ar, ag, ab, _, _, _, _ = _texture_albedo_at(
+                            hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
+                            x0, x1, x2, y0, y1, y2, b0, b1, b2,
+                        )  # fmt: skip
                     s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
@@ -1409,14 +1572,13 @@ def _project_backward(hv, row, gx, gy, grad_hv):
 @njit(cache=True)
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
-    pair_colors, grad_rgb, grad_alpha, grad_hv, grad_normals, grad_colors, grad_light,
-    grad_background,
+    pair_colors, uvs, uv_faces, texels, levels, tex_size, grad_rgb, grad_alpha, grad_hv,
+    grad_normals, grad_colors, grad_light, grad_texels, grad_background,
 ):  # fmt: skip
     """Gradients of :func:`_render_forward` for grad_rgb (B·H·W, 3) and grad_alpha (B·H·W,)
-    (0 rows: zero): accumulated into
-    grad_hv (B,V,3), grad_normals, grad_colors (like their tables; any (·,V,3) table when
-    colors has no rows) and grad_light (like light); grad_background (B·H·W, 3) written
-    unless it has 0 rows."""
+    (0 rows: zero): accumulated into grad_hv (B,V,3), grad_normals, grad_colors (like their
+    tables; any (·,V,3) table when colors has no rows), grad_light (like light) and
+    grad_texels (like texels); grad_background (B·H·W, 3) written unless it has 0 rows."""
     n_views = hv.shape[0]
     h, w = resolution[0], resolution[1]
     hw = h * w
@@ -1426,6 +1588,8 @@ def _render_backward(
     want_bg = grad_background.shape[0] > 0
     want_alpha = grad_alpha.shape[0] > 0
     has_colors = colors.shape[0] > 0
+    has_texture = uv_faces.shape[0] > 0
+    n_tex_views = _texture_views(texels, levels)
     proj, _ = _project(hv)
     flat_proj = proj.reshape((-1, 2))
     # silhouettes first: the blend's gradient w.r.t. the edge ends, and w.r.t. the
@@ -1469,6 +1633,7 @@ def _render_backward(
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
+        t_view = min(v, n_tex_views - 1)
         for r in range(h):
             for c in range(w):
                 p = (v * h + r) * w + c
@@ -1489,8 +1654,15 @@ def _render_backward(
                 x, y, z = _lerp3(normals, tn, a, b, k, b0, b1, b2)
                 nx, ny, nz, length_m, length = _unit(x, y, z)
                 ar = ag = ab = gray
+                tu = tw = frac = zero
+                lo = 0
                 if has_colors:
                     ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
+                elif has_texture:
+                    ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
+                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
+                        x0, x1, x2, y0, y1, y2, b0, b1, b2,
+                    )  # fmt: skip
                 s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
                 gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                     mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
@@ -1503,6 +1675,14 @@ def _render_backward(
                     gb0 += _corner_scatter(colors, grad_colors, tc, a, b0, ga0, ga1, ga2)
                     gb1 += _corner_scatter(colors, grad_colors, tc, b, b1, ga0, ga1, ga2)
                     gb2 += _corner_scatter(colors, grad_colors, tc, k, b2, ga0, ga1, ga2)
+                elif has_texture:
+                    g_u, g_v = _texture_backward_at(
+                        texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
+                    )
+                    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
+                    gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
+                    gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
+                    gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
                 grad_light[tl, 0] += g_d * nx
                 grad_light[tl, 1] += g_d * ny
                 grad_light[tl, 2] += g_d * nz
@@ -1515,52 +1695,55 @@ def _render_backward(
 class RenderPass(torch.autograd.Function):
     """Rasterize, shade, composite and antialias B views in one compiled pass (CPU).
 
-    ``RenderPass.apply(hv, normals, colors, light, background, faces, topology, points, eye,
-    consts, shade, resolution, antialias, max_walk)`` with hv (B,V,3) homogeneous pixel
-    coordinates, normals (B|1,V,3), colors (B|1,V,3) vertex colors or (0,V,3) for the
-    constant gray, light (B|1,3) unit directions toward the light, background (B,H,W,3)
-    (may be broadcast) — autograd on these five —, faces and topology (F,3) long, points
-    (B|1,V,3) and eye (B,3) (the facing test), consts (4,) near, far, 1/far, 1/near,
-    shade (3,) float64 mode, gray, ambient, resolution (H, W), antialias, max_walk →
-    rgb (B,H,W,3), alpha (B,H,W,1), face_id (B,H,W) int32 (not differentiable).
+    ``RenderPass.apply(hv, normals, colors, light, background, texels, faces, topology,
+    points, eye, uvs, uv_faces, levels, tex_size, consts, shade, resolution, antialias,
+    max_walk)`` with hv (B,V,3) homogeneous pixel coordinates, normals (B|1,V,3), colors
+    (B|1,V,3) vertex colors or (0,V,3), light (B|1,3) unit directions toward the light,
+    background (B,H,W,3) (may be broadcast), texels (R,3) the flattened mip pyramid of a
+    texture or (0,3) — autograd on these six —, faces and topology (F,3) long, points
+    (B|1,V,3) and eye (B,3) (the facing test), uvs (T,2) and uv_faces (F,3) long (0 rows:
+    no texture), levels (L,3) long and tex_size (2,) (W, H) of ``rasterizer.mip_levels``,
+    consts (5,) near, far, 1/far, 1/near, cull, shade (3,) float64 mode, gray, ambient,
+    resolution (H, W), antialias, max_walk → rgb (B,H,W,3), alpha (B,H,W,1), face_id
+    (B,H,W) int32 (not differentiable). The albedo: vertex colors, else the texture, else
+    the constant gray.
     """
 
     @staticmethod
     def forward(
-        ctx, hv, normals, colors, light, background, faces, topology, points, eye, consts,
-        shade, resolution, antialias, max_walk,
+        ctx, hv, normals, colors, light, background, texels, faces, topology, points, eye, uvs,
+        uv_faces, levels, tex_size, consts, shade, resolution, antialias, max_walk,
     ):  # fmt: skip
         dt = hv.dtype
-        b, n_verts = hv.shape[:2]
+        b = hv.shape[0]
         h, w = resolution
-        tables = [t.detach().contiguous().to(dt) for t in (hv, normals, colors, points, eye, light)]
-        hv_d, normals_d, colors_d, points_d, eye_d, light_d = tables
-        index = [t.contiguous() for t in (faces, topology)]
-        rgb = hv_d.new_empty((b * h * w, 3))
-        alpha = hv_d.new_empty(b * h * w)
+        tables = [
+            t.detach().contiguous().to(dt)
+            for t in (hv, normals, colors, points, eye, light, texels, uvs, tex_size)
+        ]
+        index = [t.contiguous() for t in (faces, topology, uv_faces, levels)]
+        rgb = tables[0].new_empty((b * h * w, 3))
+        alpha = tables[0].new_empty(b * h * w)
         face_id = torch.empty((b, h, w), dtype=torch.int32)
         res = np.array([h, w], dtype=np.int64)
-        pairs, pair_colors = _render_forward(
-            hv_d.numpy(),
-            index[0].numpy(),
-            res,
-            consts.numpy(),
-            normals_d.numpy(),
-            colors_d.numpy(),
-            points_d.numpy(),
-            eye_d.numpy(),
-            light_d.numpy(),
-            shade.numpy(),
-            background.detach().to(dt).numpy(),
-            index[1].numpy(),
-            max_walk,
-            antialias,
-            rgb.numpy(),
-            alpha.numpy(),
-            face_id.numpy(),
+        hv_n, normals_n, colors_n, points_n, eye_n, light_n, texels_n, uvs_n, size_n = (
+            t.numpy() for t in tables
         )
+        faces_n, topology_n, uv_faces_n, levels_n = (t.numpy() for t in index)
+        pairs, pair_colors = _render_forward(
+            hv_n, faces_n, res, consts.to(dt).numpy(), normals_n, colors_n, points_n, eye_n,
+            light_n, shade.numpy(), background.detach().to(dt).numpy(), topology_n, max_walk,
+            antialias, uvs_n, uv_faces_n, texels_n, levels_n, size_n, rgb.numpy(),
+            alpha.numpy(), face_id.numpy(),
+        )  # fmt: skip
         ctx.save_for_backward(
-            *tables, index[0], face_id, torch.from_numpy(pairs), torch.from_numpy(pair_colors)
+            *tables,
+            index[0],
+            index[2],
+            index[3],
+            face_id,
+            torch.from_numpy(pairs),
+            torch.from_numpy(pair_colors),
         )
         ctx.shade, ctx.resolution = shade, res
         ctx.mark_non_differentiable(face_id)
@@ -1568,9 +1751,9 @@ class RenderPass(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_rgb, grad_alpha, _grad_face_id):
-        hv, normals, colors, points, eye, light, faces, face_id, pairs, pair_colors = (
-            ctx.saved_tensors
-        )
+        saved = ctx.saved_tensors
+        hv, normals, colors, points, eye, light, texels, uvs, size = saved[:9]
+        faces, uv_faces, levels, face_id, pairs, pair_colors = saved[9:]
         need = ctx.needs_input_grad
         p = face_id.numel()
         g_rgb = hv.new_zeros((p, 3)) if grad_rgb is None else grad_rgb.reshape(p, 3)
@@ -1579,27 +1762,15 @@ class RenderPass(torch.autograd.Function):
         g_alpha = g_alpha.contiguous().to(hv.dtype)
         grad_hv = torch.zeros_like(hv)
         # every table gets a gradient table (dropped when not wanted): no branch per pixel
-        grads = [torch.zeros_like(t) for t in (normals, colors, light)]
+        grads = [torch.zeros_like(t) for t in (normals, colors, light, texels)]
         grad_bg = hv.new_zeros((p, 3) if need[4] else (0, 3))
         _render_backward(
-            hv.numpy(),
-            faces.numpy(),
-            ctx.resolution,
-            normals.numpy(),
-            colors.numpy(),
-            points.numpy(),
-            eye.numpy(),
-            light.numpy(),
-            ctx.shade.numpy(),
-            face_id.numpy(),
-            pairs.numpy(),
-            pair_colors.numpy(),
-            g_rgb.numpy(),
-            g_alpha.numpy(),
-            grad_hv.numpy(),
-            *(t.numpy() for t in grads),
-            grad_bg.numpy(),
-        )
-        out = [t if need[i] else None for i, t in zip((1, 2, 3), grads, strict=True)]
+            hv.numpy(), faces.numpy(), ctx.resolution, normals.numpy(), colors.numpy(),
+            points.numpy(), eye.numpy(), light.numpy(), ctx.shade.numpy(), face_id.numpy(),
+            pairs.numpy(), pair_colors.numpy(), uvs.numpy(), uv_faces.numpy(), texels.numpy(),
+            levels.numpy(), size.numpy(), g_rgb.numpy(), g_alpha.numpy(), grad_hv.numpy(),
+            *(t.numpy() for t in grads), grad_bg.numpy(),
+        )  # fmt: skip
+        out = [t if need[i] else None for i, t in zip((1, 2, 3, 5), grads, strict=True)]
         bg = grad_bg.reshape(*face_id.shape, 3) if need[4] else None
-        return grad_hv, out[0], out[1], out[2], bg, *([None] * 9)
+        return grad_hv, out[0], out[1], out[2], bg, out[3], *([None] * 13)

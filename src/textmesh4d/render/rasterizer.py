@@ -539,6 +539,24 @@ def _mip_pyramid(tex: Tensor, levels: int) -> list[Tensor]:
     return out
 
 
+def mip_levels(tex: Tensor, max_mip_level: int) -> tuple[Tensor, Tensor]:
+    """The box-filter mip pyramid of tex (B,Ht,Wt,C), flattened: (texels (R,C), levels (L,3)
+    long rows (offset, height, width)).
+
+    Level k is 2^k times smaller (odd sizes round up), at most ``max_mip_level`` levels past
+    the first (0: the texture alone). Texel (b, y, x) of level k is row
+    ``offset_k + (b·height_k + y)·width_k + x``. Differentiable w.r.t. tex.
+    """
+    bt, ht, wt, c = tex.shape
+    n_levels = min(max_mip_level, math.ceil(math.log2(max(ht, wt)))) if max(ht, wt) > 1 else 0
+    pyramid = _mip_pyramid(tex.permute(0, 3, 1, 2), max(n_levels, 0))
+    flat = torch.cat([lv.permute(0, 2, 3, 1).reshape(-1, c) for lv in pyramid])
+    sizes = [(lv.shape[-2], lv.shape[-1]) for lv in pyramid]
+    offsets = np.cumsum([0] + [bt * lh * lw for lh, lw in sizes])[:-1]
+    levels = torch.tensor([[int(o), lh, lw] for o, (lh, lw) in zip(offsets, sizes, strict=True)])
+    return flat, levels
+
+
 def texture(
     tex: Tensor,
     uv: Tensor,
@@ -569,14 +587,9 @@ def texture(
     if view is None or tex.shape[0] == 1:
         view = torch.zeros(n, dtype=torch.long, device=uv.device)
     bt, ht, wt, c = tex.shape
-    use_mip = uv_dc is not None and uv_dr is not None and max_mip_level > 0 and max(ht, wt) > 1
-    n_levels = min(max_mip_level, math.ceil(math.log2(max(ht, wt)))) if use_mip else 0
-    levels = _mip_pyramid(tex.permute(0, 3, 1, 2), n_levels)
-    sizes = torch.tensor([[lv.shape[-2], lv.shape[-1]] for lv in levels], device=uv.device)
-    flat = torch.cat([lv.permute(0, 2, 3, 1).reshape(-1, c) for lv in levels])
-    offsets = torch.tensor([0] + [lv[0, 0].numel() * bt for lv in levels], device=uv.device).cumsum(
-        0
-    )[:-1]
+    use_mip = uv_dc is not None and uv_dr is not None
+    flat, levels = mip_levels(tex, max_mip_level if use_mip else 0)
+    sizes, offsets = levels[:, 1:].to(uv.device), levels[:, 0].to(uv.device)
 
     def bilinear(level: Tensor) -> Tensor:
         lh, lw = sizes[level, 0], sizes[level, 1]
@@ -598,7 +611,7 @@ def texture(
         bottom = fetch(x0, y0 + 1) * (1 - fx) + fetch(x0 + 1, y0 + 1) * fx
         return top * (1 - fy) + bottom * fy
 
-    if not use_mip or len(levels) == 1:
+    if len(levels) == 1:
         return bilinear(torch.zeros(n, dtype=torch.long, device=uv.device))
     scale = torch.tensor([wt, ht], dtype=uv.dtype, device=uv.device)
     footprint = torch.maximum(

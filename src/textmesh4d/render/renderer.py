@@ -173,16 +173,20 @@ def render(
                 _per_view(ld, batch, "light_direction", 1), dim=-1
             )
     bg = _background(background, verts, batch, (h, w))
-    if kernels is not None and texture is None:
+    textured = None
+    if texture is not None:
+        textured = _texture_inputs(faces, verts, batch, uvs, uv_faces, texture)
+    # the one-pass kernels have no gradient w.r.t. the uvs: those go through the fragments
+    if kernels is not None and (textured is None or not textured[1].requires_grad):
         raster.check_face_indices(faces, verts.shape[1])
         rgb, alpha, geometry = _render_compiled(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-            cull_backfaces,
+            cull_backfaces, textured,
         )  # fmt: skip
     else:
         rgb, alpha, geometry = _render_fragments(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-            cull_backfaces, uvs, uv_faces, texture, use_nvdiffrast, backend,
+            cull_backfaces, textured, use_nvdiffrast, backend,
         )  # fmt: skip
     if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
         # nothing visible: keep the images on the graph so backward() gives zero gradients
@@ -197,7 +201,19 @@ def _shade_consts(shading: str, ambient: float, kernels) -> Tensor:
 
 
 def _render_compiled(
-    kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias, cull
+    kernels,
+    verts,
+    faces,
+    cams,
+    pos,
+    colors,
+    to_light,
+    bg,
+    shading,
+    ambient,
+    antialias,
+    cull,
+    textured,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
     """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
     (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
@@ -210,16 +226,28 @@ def _render_compiled(
     else:
         topology = torch.full_like(faces, -1)
     near, far = cams.near, cams.far
+    if textured is None:
+        texels, levels, size = verts.new_empty((0, 3)), torch.zeros((1, 3), dtype=torch.long), None
+        uvs, uv_faces = verts.new_empty((0, 2)), faces.new_empty((0, 3))
+    else:
+        tex, uvs, uv_faces = textured
+        texels, levels = raster.mip_levels(tex, 16)
+        size = (tex.shape[2], tex.shape[1])
     rgb, alpha, face_id = kernels.RenderPass.apply(
         hv,
         normals,
         verts.new_empty((0, n_verts, 3)) if colors is None else colors,
         verts.new_zeros((1, 3)) if to_light is None else to_light,
         bg,
+        texels,
         faces,
         topology,
         verts,
         cams.eye,
+        uvs,
+        uv_faces,
+        levels,
+        torch.tensor(size or (1, 1), dtype=verts.dtype),
         torch.tensor([near, far, 1.0 / far, 1.0 / near, float(cull)], dtype=verts.dtype),
         _shade_consts(shading, ambient, kernels),
         (h, w),
@@ -246,7 +274,7 @@ def _render_compiled(
 
 def _render_fragments(
     kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-    cull, uvs, uv_faces, texture, use_nvdiffrast, backend,
+    cull, textured, use_nvdiffrast, backend,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:  # fmt: skip
     """rgb, alpha and the geometry images through :class:`~.rasterizer.Fragments`: the
     PyTorch path on any device, nvdiffrast on CUDA, and textured meshes on CPU (per-fragment
@@ -261,7 +289,7 @@ def _render_fragments(
             (h, w),
             near=cams.near,
             far=cams.far,
-            derivatives=texture is not None,
+            derivatives=textured is not None,
             cull_backfaces=cull,
             backend=backend,
         )
@@ -271,8 +299,8 @@ def _render_fragments(
         else kernels.VertexNormals.apply(verts, faces)
     )
     albedo = None
-    if texture is not None:
-        albedo = _texture_albedo(frags, faces, verts, batch, uvs, uv_faces, texture, backend)
+    if textured is not None:
+        albedo = _texture_albedo(frags, textured, backend)
     if kernels is not None:
         # interpolation, normalization and shading fused per fragment
         empty = verts.new_empty((0, verts.shape[1], 3))
@@ -362,17 +390,16 @@ def _shade_fragments(
     return lambert(albedo, normal, light, to_eye, ambient), normal
 
 
-def _texture_albedo(
-    frags: Fragments,
+def _texture_inputs(
     faces: Tensor,
     verts: Tensor,
     batch: int,
     uvs: Tensor | None,
     uv_faces: Tensor | None,
     tex: Tensor,
-    backend: Backend,
-) -> Tensor:
-    """(N,3) albedo per fragment looked up in the texture (trilinear, mip-mapped)."""
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Checked texture (B|1,Ht,Wt,3), uvs (T,2) in the vertices' dtype and per-corner uv
+    indices (F,3)."""
     if uvs is None:
         raise RenderError("a texture needs uvs (and uv_faces for face-varying UVs)")
     tex = _per_view(torch.as_tensor(tex, device=verts.device), batch, "texture", 3).to(verts.dtype)
@@ -385,10 +412,20 @@ def _texture_albedo(
     if (
         uvs.ndim != 2
         or uvs.shape[-1] != 2
-        or (corner.numel() and int(corner.max()) >= uvs.shape[0])
+        or (corner.numel() and (int(corner.max()) >= uvs.shape[0] or int(corner.min()) < 0))
     ):
         raise RenderError(
             f"uvs must be (T,2) covering every index of uv_faces, got {tuple(uvs.shape)}"
         )
+    return tex, uvs, corner
+
+
+def _texture_albedo(
+    frags: Fragments,
+    textured: tuple[Tensor, Tensor, Tensor],
+    backend: Backend,
+) -> Tensor:
+    """(N,3) albedo per fragment looked up in the texture (trilinear, mip-mapped)."""
+    tex, uvs, corner = textured
     uv, uv_dc, uv_dr = interpolate_fragments(uvs, frags, corner, derivatives=True, backend=backend)
     return raster.texture(tex, uv, frags.view, uv_dc=uv_dc, uv_dr=uv_dr)
