@@ -337,8 +337,9 @@ def _bary_backward_at(
     g1 = g1 + gz * hv[v, b, 2]
     g2 = g2 + gz * hv[v, k, 2]
     mean = g0 * b0 + g1 * b1 + g2 * b2
-    # b_i = D_i / ΣD: ∂L/∂D_j = (g_j − Σ g_i·b_i) / ΣD
-    e0, e1, e2 = (g0 - mean) / s, (g1 - mean) / s, (g2 - mean) / s
+    # b_i = D_i / ΣD: ∂L/∂D_j = (g_j − Σ g_i·b_i) / ΣD (one division: they are slow)
+    inv_s = type(s)(1.0) / s
+    e0, e1, e2 = (g0 - mean) * inv_s, (g1 - mean) * inv_s, (g2 - mean) * inv_s
     gx0 = e1 * -y2 + e2 * y1
     gx1 = e0 * y2 + e2 * -y0
     gx2 = e0 * -y1 + e1 * y0
@@ -887,7 +888,8 @@ def _unit(x, y, z):
     """(nx, ny, nz, m, |x|) with n = x / m, m = max(|x|, 1e-20), as normalize(eps=1e-20)."""
     length = math.sqrt(x * x + y * y + z * z)
     m = max(length, type(x)(1e-20))
-    return x / m, y / m, z / m, m, length
+    inv_m = type(x)(1.0) / m
+    return x * inv_m, y * inv_m, z * inv_m, m, length
 
 
 @njit(cache=True, inline="always")
@@ -933,10 +935,12 @@ def _shade_grad(
             gny += g_d * ly
             gnz += g_d * lz
     # n = x / max(|x|, eps)
+    inv_m = one / m
     if length >= dt(1e-20):
         dot = nx * gnx + ny * gny + nz * gnz
-        return (gnx - nx * dot) / m, (gny - ny * dot) / m, (gnz - nz * dot) / m, ga0, ga1, ga2, g_d
-    return gnx / m, gny / m, gnz / m, ga0, ga1, ga2, g_d
+        gx, gy, gz = (gnx - nx * dot) * inv_m, (gny - ny * dot) * inv_m, (gnz - nz * dot) * inv_m
+        return gx, gy, gz, ga0, ga1, ga2, g_d
+    return gnx * inv_m, gny * inv_m, gnz * inv_m, ga0, ga1, ga2, g_d
 
 
 @njit(cache=True, inline="always")
@@ -1395,7 +1399,9 @@ class VertexNormals(torch.autograd.Function):
 
 
 # The one-pass render of the facade (RenderPass). It lives in this file with the helpers it
-# inlines: numba's cache of a function is invalidated only by changes to its own file.
+# inlines: numba's cache of a function is invalidated only by changes to its own file. Its
+# kernels use IEEE division (error_model="numpy") instead of a zero check per division:
+# degenerate faces never reach the per-pixel code (the face set-up drops them).
 #
 # The facade's whole render pass on CPU as two compiled kernels (numba): :class:`RenderPass`.
 #
@@ -1445,7 +1451,7 @@ def _project(hv):
     return proj, cw
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
     topology, max_walk, antialias, uvs, uv_faces, texels, levels, tex_size, rgb, alpha, face_id,
@@ -1569,7 +1575,7 @@ def _project_backward(hv, row, gx, gy, grad_hv):
         grad_hv[v, i, 1] += gy
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
     pair_colors, uvs, uv_faces, texels, levels, tex_size, grad_rgb, grad_alpha, grad_hv,
@@ -1634,6 +1640,7 @@ def _render_backward(
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         t_view = min(v, n_tex_views - 1)
+        glx = gly = glz = zero
         for r in range(h):
             for c in range(w):
                 p = (v * h + r) * w + c
@@ -1683,13 +1690,15 @@ def _render_backward(
                     gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
                     gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
                     gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
-                grad_light[tl, 0] += g_d * nx
-                grad_light[tl, 1] += g_d * ny
-                grad_light[tl, 2] += g_d * nz
+                # the light's gradient sums over the whole view: in registers, not memory
+                glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
                 _bary_backward_at(
                     hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0, gb1, gb2,
                     zero, grad_hv,
                 )  # fmt: skip
+        grad_light[tl, 0] += glx
+        grad_light[tl, 1] += gly
+        grad_light[tl, 2] += glz
 
 
 class RenderPass(torch.autograd.Function):
