@@ -244,3 +244,20 @@ def test_nvdiffrast_backend_matches_the_pytorch_backend():
     assert agree > 0.995
     ours = render(v.cpu(), f.cpu(), cams.to("cpu"), vertex_colors=colors.cpu())
     assert (fast.rgb.cpu() - ours.rgb).abs().mean() < 0.01
+
+
+def test_geometry_images_are_made_on_access_in_the_render_calls_autograd_mode():
+    v, f = icosphere(2, 0.7)
+    cams = Cameras.orbit(torch.tensor([20.0]), torch.tensor([40.0]), 2.4, 45.0, (24, 24))
+    verts = v.clone().requires_grad_(True)
+    out = render(verts, f, cams, shading="lambert")
+    with torch.no_grad():  # accessed later under no_grad: still on the render call's graph
+        normal, depth = out.normal, out.depth
+    assert normal.requires_grad and depth.requires_grad
+    depth.sum().backward()
+    assert verts.grad.abs().sum() > 0
+    with torch.no_grad():
+        quiet = render(v, f, cams)
+    assert not quiet.depth.requires_grad
+    assert torch.equal(quiet.face_id, out.face_id)
+    assert torch.equal(quiet.depth, depth.detach())

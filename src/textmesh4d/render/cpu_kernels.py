@@ -683,6 +683,19 @@ def _crossing(proj, pairs, k, w, hw):
     return t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy
 
 
+@njit(cache=True, inline="always")
+def _crossing_grad(g_t, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy):
+    """The gradient of the crossing t (given g_t) w.r.t. the silhouette edge's two projected
+    ends a and b: (a_x, a_y, b_x, b_y). t = e_i / (e_i − e_o), e = d × (c − v_a) with
+    d = v_b − v_a (the values of :func:`_crossing`)."""
+    den = e_i - e_o
+    g_ei = g_t * -e_o / (den * den)
+    g_eo = g_t * e_i / (den * den)
+    g_dx = g_ei * (ciy - vay) + g_eo * (coy - vay)
+    g_dy = -(g_ei * (cix - vax) + g_eo * (cox - vax))
+    return (g_ei + g_eo) * dy - g_dx, -(g_ei + g_eo) * dx - g_dy, g_dx, g_dy
+
+
 @njit(cache=True)
 def antialias_apply(color, proj, pairs, resolution, out):
     """Add to out (P,C) (a copy of color (P,C), P = B·H·W) the coverage blends of the pairs (M,4).
@@ -732,19 +745,12 @@ def antialias_backward(color, proj, pairs, resolution, grad_out, grad_color, gra
                 grad_color[p_in, ch] -= (half - t) * g
         if not (raw >= zero and raw <= one):
             continue  # clamped: t does not move with the edge
-        # t = e_i / (e_i − e_o), e = d × (c − v_a) with d = v_b − v_a
-        den = e_i - e_o
-        g_ei = g_t * -e_o / (den * den)
-        g_eo = g_t * e_i / (den * den)
-        g_dx = g_ei * (ciy - vay) + g_eo * (coy - vay)
-        g_dy = -(g_ei * (cix - vax) + g_eo * (cox - vax))
-        g_vax = (g_ei + g_eo) * dy
-        g_vay = -(g_ei + g_eo) * dx
+        gax, gay, gbx, gby = _crossing_grad(g_t, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy)
         a, b = pairs[k, 2], pairs[k, 3]
-        grad_proj[a, 0] += g_vax - g_dx
-        grad_proj[a, 1] += g_vay - g_dy
-        grad_proj[b, 0] += g_dx
-        grad_proj[b, 1] += g_dy
+        grad_proj[a, 0] += gax
+        grad_proj[a, 1] += gay
+        grad_proj[b, 0] += gbx
+        grad_proj[b, 1] += gby
 
 
 class Antialias(torch.autograd.Function):
@@ -1098,11 +1104,12 @@ def _texture_backward_at(texels, grad_texels, levels, t_view, tu, tw, lo, frac, 
 
 
 @njit(cache=True)
-def _shade_forward(
+def _shade_fragments(
     bary, faces, face, pixel, hw, normals, colors, albedo, points, eye, light, consts,
-    out_color, out_normal,
+    out_color, out_normal, grad_color, grad_normal, grad_bary, grad_normals, grad_colors,
+    grad_albedo, grad_light,
 ):  # fmt: skip
-    """Shade fragments: interpolated unit normals out_normal (N,3) and colors out_color (N,3).
+    """Shade fragments, forward (grad_bary has 0 rows) or backward.
 
     bary (N,3); faces (F,3) int64; face, pixel (N,) int64 visible face and flat pixel index
     (b·hw + …) of each fragment; hw: pixels per view; normals, points (B|1,V,3)
@@ -1110,43 +1117,17 @@ def _shade_forward(
     (N,3) per fragment, or both empty for the constant albedo consts[1]; eye (B,3); light
     (B|1,3) unit directions toward the light; consts: mode (:data:`SHADE_MODES`), gray,
     ambient (see :func:`_shade_color`).
+
+    Forward: interpolated unit normals out_normal (N,3) and colors out_color (N,3).
+    Backward, for grad_color (N,3) and grad_normal (N,3) (0 rows: zero): grad_bary (N,3)
+    written, grad_normals, grad_colors (like their inputs; a table of the normals' shape
+    when colors has no rows), grad_light (like light) accumulated into, grad_albedo (N,3)
+    written unless it has 0 rows.
     """
     dt = bary.dtype.type
     mode, gray, ambient = int(consts[0]), dt(consts[1]), dt(consts[2])
-    for n in range(bary.shape[0]):
-        v = pixel[n] // hw
-        tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
-        tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
-        k0, k1, k2 = faces[face[n], 0], faces[face[n], 1], faces[face[n], 2]
-        b0, b1, b2 = bary[n, 0], bary[n, 1], bary[n, 2]
-        x, y, z = _lerp3(normals, tn, k0, k1, k2, b0, b1, b2)
-        nx, ny, nz, _, _ = _unit(x, y, z)
-        if colors.shape[0] > 0:
-            ar, ag, ab = _lerp3(colors, tc, k0, k1, k2, b0, b1, b2)
-        elif albedo.shape[0] > 0:
-            ar, ag, ab = albedo[n, 0], albedo[n, 1], albedo[n, 2]
-        else:
-            ar = ag = ab = gray
-        s = _facing(tp, v, k0, k1, k2, b0, b1, b2, points, eye, nx, ny, nz)
-        cr, cg, cb = _shade_color(
-            mode, ambient, nx, ny, nz, s, light[tl, 0], light[tl, 1], light[tl, 2], ar, ag, ab
-        )
-        out_color[n, 0], out_color[n, 1], out_color[n, 2] = cr, cg, cb
-        out_normal[n, 0], out_normal[n, 1], out_normal[n, 2] = nx, ny, nz
-
-
-@njit(cache=True)
-def _shade_backward(
-    bary, faces, face, pixel, hw, normals, colors, albedo, points, eye, light, consts,
-    grad_color, grad_normal, grad_bary, grad_normals, grad_colors, grad_albedo, grad_light,
-):  # fmt: skip
-    """Gradients of :func:`_shade_forward` for grad_color (N,3) and grad_normal (N,3) (0 rows:
-    zero): grad_bary (N,3) written, grad_normals, grad_colors (like their inputs; a table
-    of the normals' shape when colors has no rows), grad_light (like light) accumulated
-    into, grad_albedo (N,3) written unless it has 0 rows."""
-    dt = bary.dtype.type
-    mode, gray, ambient = int(consts[0]), dt(consts[1]), dt(consts[2])
     zero = dt(0.0)
+    backward = grad_bary.shape[0] > 0
     for n in range(bary.shape[0]):
         v = pixel[n] // hw
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
@@ -1163,6 +1144,11 @@ def _shade_backward(
             ar = ag = ab = gray
         s = _facing(tp, v, k0, k1, k2, b0, b1, b2, points, eye, nx, ny, nz)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
+        if not backward:
+            cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
+            out_color[n, 0], out_color[n, 1], out_color[n, 2] = cr, cg, cb
+            out_normal[n, 0], out_normal[n, 1], out_normal[n, 2] = nx, ny, nz
+            continue
         gnx = gny = gnz = zero
         if grad_normal.shape[0] > 0:
             gnx, gny, gnz = grad_normal[n, 0], grad_normal[n, 1], grad_normal[n, 2]
@@ -1194,7 +1180,7 @@ class Shade(torch.autograd.Function):
     (N,3) or (0,3), light (B|1,3) (autograd on these five), points (B|1,V,3) and eye (B,3)
     (only for the facing test: no gradient), faces (F,3), face and pixel (N,) long, consts
     (3,) float64: mode, gray, ambient, and hw the pixels per view (see
-    :func:`_shade_forward`) → color (N,3), unit normal (N,3).
+    :func:`_shade_fragments`) → color (N,3), unit normal (N,3).
     """
 
     @staticmethod
@@ -1210,14 +1196,12 @@ class Shade(torch.autograd.Function):
         color = bary.new_empty((bary.shape[0], 3))
         normal = bary.new_empty((bary.shape[0], 3))
         arrays = [t.numpy() for t in tables]
-        _shade_forward(
-            arrays[0],
-            *(t.numpy() for t in index),
-            hw,
-            *arrays[1:],
-            color.numpy(),
-            normal.numpy(),
-        )
+        none3 = np.empty((0, 3), arrays[0].dtype)
+        none_v = np.empty((0, 0, 3), arrays[0].dtype)
+        _shade_fragments(
+            arrays[0], *(t.numpy() for t in index), hw, *arrays[1:], color.numpy(),
+            normal.numpy(), none3, none3, none3, none_v, none_v, none3, none3,
+        )  # fmt: skip
         ctx.save_for_backward(*tables, *index)
         ctx.hw = hw
         return color, normal
@@ -1237,18 +1221,12 @@ class Shade(torch.autograd.Function):
         grads = [torch.zeros_like(t) for t in (normals, colors)]
         grads.append(torch.empty_like(albedo) if need[3] else albedo.new_empty((0, 3)))
         grads.append(torch.zeros_like(light))
-        _shade_backward(
-            bary.numpy(),
-            faces.numpy(),
-            face.numpy(),
-            pixel.numpy(),
-            ctx.hw,
-            *(t.numpy() for t in tables),
-            g_c.numpy(),
-            g_n.numpy(),
-            grad_bary.numpy(),
-            *(g.numpy() for g in grads),
-        )
+        none3 = np.empty((0, 3), bary.numpy().dtype)
+        _shade_fragments(
+            bary.numpy(), faces.numpy(), face.numpy(), pixel.numpy(), ctx.hw,
+            *(t.numpy() for t in tables), none3, none3, g_c.numpy(), g_n.numpy(),
+            grad_bary.numpy(), *(g.numpy() for g in grads),
+        )  # fmt: skip
         out = [g if need[i] else None for i, g in zip((1, 2, 3, 5), grads, strict=True)]
         return grad_bary, out[0], out[1], out[2], None, out[3], *([None] * 6)
 
@@ -1300,6 +1278,19 @@ class GeometryImage(torch.autograd.Function):
         return grad_normal, grad_depth, None, None
 
 
+@njit(cache=True, inline="always")
+def _face_edges(vertices, b, k0, k1, k2):
+    """The edge vectors v1 − v0 (3) and v2 − v0 (3) of a face of mesh b of vertices (B,V,3)."""
+    return (
+        vertices[b, k1, 0] - vertices[b, k0, 0],
+        vertices[b, k1, 1] - vertices[b, k0, 1],
+        vertices[b, k1, 2] - vertices[b, k0, 2],
+        vertices[b, k2, 0] - vertices[b, k0, 0],
+        vertices[b, k2, 1] - vertices[b, k0, 1],
+        vertices[b, k2, 2] - vertices[b, k0, 2],
+    )
+
+
 @njit(cache=True)
 def _vertex_normals_forward(vertices, faces, acc, normals):
     """acc (B,V,3) (zero-filled): Σ over the faces at each vertex of the face's cross product
@@ -1308,16 +1299,7 @@ def _vertex_normals_forward(vertices, faces, acc, normals):
     for b in range(vertices.shape[0]):
         for f in range(faces.shape[0]):
             k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            ax, ay = (
-                vertices[b, k1, 0] - vertices[b, k0, 0],
-                vertices[b, k1, 1] - vertices[b, k0, 1],
-            )
-            az = vertices[b, k1, 2] - vertices[b, k0, 2]
-            bx, by = (
-                vertices[b, k2, 0] - vertices[b, k0, 0],
-                vertices[b, k2, 1] - vertices[b, k0, 1],
-            )
-            bz = vertices[b, k2, 2] - vertices[b, k0, 2]
+            ax, ay, az, bx, by, bz = _face_edges(vertices, b, k0, k1, k2)
             nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
             for k in (k0, k1, k2):
                 acc[b, k, 0] += nx
@@ -1348,16 +1330,7 @@ def _vertex_normals_backward(vertices, faces, acc, normals, grad_normals, grad_v
             gx = grad_acc[k0, 0] + grad_acc[k1, 0] + grad_acc[k2, 0]
             gy = grad_acc[k0, 1] + grad_acc[k1, 1] + grad_acc[k2, 1]
             gz = grad_acc[k0, 2] + grad_acc[k1, 2] + grad_acc[k2, 2]
-            ax, ay = (
-                vertices[b, k1, 0] - vertices[b, k0, 0],
-                vertices[b, k1, 1] - vertices[b, k0, 1],
-            )
-            az = vertices[b, k1, 2] - vertices[b, k0, 2]
-            bx, by = (
-                vertices[b, k2, 0] - vertices[b, k0, 0],
-                vertices[b, k2, 1] - vertices[b, k0, 1],
-            )
-            bz = vertices[b, k2, 2] - vertices[b, k0, 2]
+            ax, ay, az, bx, by, bz = _face_edges(vertices, b, k0, k1, k2)
             # d(a × b)·g = (b × g)·da + (g × a)·db
             gax, gay, gaz = by * gz - bz * gy, bz * gx - bx * gz, bx * gy - by * gx
             gbx, gby, gbz = gy * az - gz * ay, gz * ax - gx * az, gx * ay - gy * ax
@@ -1623,16 +1596,9 @@ def _render_backward(
             g_t = -g_t
         if not (raw >= zero and raw <= dt(1.0)):
             continue  # clamped: t does not move with the edge
-        # t = e_i / (e_i − e_o), e = d × (c − v_a) with d = v_b − v_a
-        den = e_i - e_o
-        g_ei = g_t * -e_o / (den * den)
-        g_eo = g_t * e_i / (den * den)
-        g_dx = g_ei * (ciy - vay) + g_eo * (coy - vay)
-        g_dy = -(g_ei * (cix - vax) + g_eo * (cox - vax))
-        g_vax = (g_ei + g_eo) * dy
-        g_vay = -(g_ei + g_eo) * dx
-        _project_backward(hv, pairs[m, 2], g_vax - g_dx, g_vay - g_dy, grad_hv)
-        _project_backward(hv, pairs[m, 3], g_dx, g_dy, grad_hv)
+        gax, gay, gbx, gby = _crossing_grad(g_t, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy)
+        _project_backward(hv, pairs[m, 2], gax, gay, grad_hv)
+        _project_backward(hv, pairs[m, 3], gbx, gby, grad_hv)
     order = np.argsort(corr_pixel, kind="mergesort")
     next_corr = 0
     for v in range(n_views):

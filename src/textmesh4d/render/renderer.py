@@ -30,8 +30,10 @@ class RenderOutput:
     """Images of B views, rows from the top, float in the vertices' dtype.
 
     ``rgb`` and ``alpha`` are made by the render call; ``normal``, ``depth`` and
-    ``face_id`` on first access (differentiable as well: they stay on the graph of the
-    call's inputs), so a caller that needs only the color pays for nothing else.
+    ``face_id`` on first access, in the autograd mode of the render call (differentiable
+    when it was: they join the graph of the call's inputs, so access them before that
+    graph is freed by a backward pass), and a caller that needs only the color pays for
+    nothing else.
     """
 
     def __init__(
@@ -45,11 +47,13 @@ class RenderOutput:
         self.alpha = alpha
         """(B,H,W,1) coverage in [0, 1] (fractional at antialiased silhouettes)."""
         self._geometry = geometry
+        self._grad_mode = torch.is_grad_enabled()
         self._images: tuple[Tensor, Tensor, Tensor] | None = None
 
     def _geometry_images(self) -> tuple[Tensor, Tensor, Tensor]:
         if self._images is None:
-            self._images = self._geometry()
+            with torch.set_grad_enabled(self._grad_mode):
+                self._images = self._geometry()
         return self._images
 
     @property
