@@ -326,11 +326,10 @@ def _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2):
 
 
 @njit(cache=True, inline="always")
-def _bary_backward_at(
-    hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz, grad_hv
-):
-    """Accumulate into grad_hv (B,V,3) the gradient of :func:`_bary_at`'s barycentrics
-    (g0, g1, g2) and view depth (gz) of one fragment."""
+def _bary_grad_at(hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz):
+    """The gradient of :func:`_bary_at`'s barycentrics (g0, g1, g2) and view depth (gz) of one
+    fragment w.r.t. its corners' homogeneous pixel coordinates: (X_a, X_b, X_k, Y_a, Y_b,
+    Y_k, w_a, w_b, w_k)."""
     s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
     # depth = Σ b_i·w_i: its gradient reaches the barycentrics and the w_i directly
     g0 = g0 + gz * hv[v, a, 2]
@@ -346,15 +345,71 @@ def _bary_backward_at(
     gy0 = e1 * x2 + e2 * -x1
     gy1 = e0 * -x2 + e2 * x0
     gy2 = e0 * x1 + e1 * -x0
-    grad_hv[v, a, 0] += gx0
-    grad_hv[v, b, 0] += gx1
-    grad_hv[v, k, 0] += gx2
-    grad_hv[v, a, 1] += gy0
-    grad_hv[v, b, 1] += gy1
-    grad_hv[v, k, 1] += gy2
-    grad_hv[v, a, 2] += -pc * gx0 - pr * gy0 + gz * b0
-    grad_hv[v, b, 2] += -pc * gx1 - pr * gy1 + gz * b1
-    grad_hv[v, k, 2] += -pc * gx2 - pr * gy2 + gz * b2
+    return (
+        gx0,
+        gx1,
+        gx2,
+        gy0,
+        gy1,
+        gy2,
+        -pc * gx0 - pr * gy0 + gz * b0,
+        -pc * gx1 - pr * gy1 + gz * b1,
+        -pc * gx2 - pr * gy2 + gz * b2,
+    )
+
+
+@njit(cache=True, inline="always")
+def _scatter_corners(table, t, a, b, k, g):
+    """table[t, corner, ch] += g[3·ch + i] for the corners (a, b, k) = i = 0, 1, 2: the 9-tuple
+    g is channel-major, as :func:`_bary_grad_at` returns it."""
+    table[t, a, 0] += g[0]
+    table[t, b, 0] += g[1]
+    table[t, k, 0] += g[2]
+    table[t, a, 1] += g[3]
+    table[t, b, 1] += g[4]
+    table[t, k, 1] += g[5]
+    table[t, a, 2] += g[6]
+    table[t, b, 2] += g[7]
+    table[t, k, 2] += g[8]
+
+
+@njit(cache=True, inline="always")
+def _bary_backward_at(
+    hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz, grad_hv
+):
+    """Accumulate into grad_hv (B,V,3) the gradient of :func:`_bary_at`'s barycentrics
+    (g0, g1, g2) and view depth (gz) of one fragment."""
+    g = _bary_grad_at(hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz)
+    _scatter_corners(grad_hv, v, a, b, k, g)
+
+
+@njit(cache=True, inline="always")
+def _add9(acc, g):
+    """The element-wise sum of two 9-tuples (gradient sums kept in registers)."""
+    return (
+        acc[0] + g[0],
+        acc[1] + g[1],
+        acc[2] + g[2],
+        acc[3] + g[3],
+        acc[4] + g[4],
+        acc[5] + g[5],
+        acc[6] + g[6],
+        acc[7] + g[7],
+        acc[8] + g[8],
+    )
+
+
+@njit(cache=True, inline="always")
+def _dot_row(table, t, row, gx, gy, gz):
+    """table[t, row]·(gx, gy, gz)."""
+    return table[t, row, 0] * gx + table[t, row, 1] * gy + table[t, row, 2] * gz
+
+
+@njit(cache=True, inline="always")
+def _spread(b0, b1, b2, gx, gy, gz):
+    """The 9-tuple (channel-major, as :func:`_scatter_corners` takes it) of b_i·g for the
+    three corners: a gradient g shared by the corners in proportion to their barycentrics."""
+    return b0 * gx, b1 * gx, b2 * gx, b0 * gy, b1 * gy, b2 * gy, b0 * gz, b1 * gz, b2 * gz
 
 
 @njit(cache=True)
@@ -1608,14 +1663,28 @@ def _render_backward(
         t_view = min(v, n_tex_views - 1)
         glx = gly = glz = zero
         for r in range(h):
-            for c in range(w):
+            # gradient sums of the face the row is in, kept in registers: consecutive pixels
+            # mostly show the same face, and adding each pixel's share to the tables
+            # would chain every pixel's stores to the one before
+            run, ra, rb, rk = -1, 0, 0, 0
+            acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
+            for c in range(w + 1):
+                f = face_id[v, r, c] if c < w else -1
+                if f != run and run >= 0:
+                    _scatter_corners(grad_hv, v, ra, rb, rk, acc_hv)
+                    _scatter_corners(grad_normals, tn, ra, rb, rk, acc_n)
+                    if has_colors:
+                        _scatter_corners(grad_colors, tc, ra, rb, rk, acc_c)
+                    run = -1
+                    acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
+                if c == w:
+                    break
                 p = (v * h + r) * w + c
                 g0, g1, g2 = grad_rgb[p, 0], grad_rgb[p, 1], grad_rgb[p, 2]
                 while next_corr < order.shape[0] and corr_pixel[order[next_corr]] == p:
                     q = order[next_corr]
                     g0, g1, g2 = g0 + corr[q, 0], g1 + corr[q, 1], g2 + corr[q, 2]
                     next_corr += 1
-                f = face_id[v, r, c]
                 if f < 0:
                     if want_bg:
                         grad_background[p, 0], grad_background[p, 1] = g0, g1
@@ -1641,13 +1710,16 @@ def _render_backward(
                     mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
                     g0, g1, g2, zero, zero, zero,
                 )  # fmt: skip
-                gb0 = _corner_scatter(normals, grad_normals, tn, a, b0, gx, gy, gz)
-                gb1 = _corner_scatter(normals, grad_normals, tn, b, b1, gx, gy, gz)
-                gb2 = _corner_scatter(normals, grad_normals, tn, k, b2, gx, gy, gz)
+                run, ra, rb, rk = f, a, b, k
+                gb0 = _dot_row(normals, tn, a, gx, gy, gz)
+                gb1 = _dot_row(normals, tn, b, gx, gy, gz)
+                gb2 = _dot_row(normals, tn, k, gx, gy, gz)
+                acc_n = _add9(acc_n, _spread(b0, b1, b2, gx, gy, gz))
                 if has_colors:
-                    gb0 += _corner_scatter(colors, grad_colors, tc, a, b0, ga0, ga1, ga2)
-                    gb1 += _corner_scatter(colors, grad_colors, tc, b, b1, ga0, ga1, ga2)
-                    gb2 += _corner_scatter(colors, grad_colors, tc, k, b2, ga0, ga1, ga2)
+                    gb0 += _dot_row(colors, tc, a, ga0, ga1, ga2)
+                    gb1 += _dot_row(colors, tc, b, ga0, ga1, ga2)
+                    gb2 += _dot_row(colors, tc, k, ga0, ga1, ga2)
+                    acc_c = _add9(acc_c, _spread(b0, b1, b2, ga0, ga1, ga2))
                 elif has_texture:
                     g_u, g_v = _texture_backward_at(
                         texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
@@ -1656,11 +1728,14 @@ def _render_backward(
                     gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
                     gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
                     gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
-                # the light's gradient sums over the whole view: in registers, not memory
+                # the light's gradient sums over the whole view
                 glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
-                _bary_backward_at(
-                    hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0, gb1, gb2,
-                    zero, grad_hv,
+                acc_hv = _add9(
+                    acc_hv,
+                    _bary_grad_at(
+                        hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0, gb1,
+                        gb2, zero,
+                    ),
                 )  # fmt: skip
         grad_light[tl, 0] += glx
         grad_light[tl, 1] += gly
