@@ -340,11 +340,10 @@ def _render_fragments(
             image = nvdiffrast_backend.antialias(image, frags, pos, faces)
         else:
             image = raster.antialias(image, frags, pos, faces, backend=backend)
-    face_id = frags.face_id
     return (
         image[..., :3],
         image[..., 3:],
-        lambda: (geometry[..., :3], geometry[..., 3:], face_id),
+        lambda: (geometry[..., :3], geometry[..., 3:], frags.face_id),
     )
 
 
