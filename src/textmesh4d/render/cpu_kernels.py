@@ -234,6 +234,33 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
 
 
 @njit(cache=True)
+def _zbuffer_workspace(hv, n_faces, w):
+    """Work arrays of the z-buffer for F faces and W columns: coef (F,12), span (F,12), boxes
+    (F,4), valid (F,) (see :func:`_setup_face`), the column centers (W,) and the band's
+    inverse depths and face ids (ROWS_PER_BAND, W)."""
+    return (
+        np.empty((n_faces, 12), hv.dtype),
+        np.empty((n_faces, 12), np.float64),
+        np.empty((n_faces, 4), np.int64),
+        np.zeros(n_faces, np.bool_),
+        column_centers(w, hv),
+        np.empty((ROWS_PER_BAND, w), np.float32),
+        np.empty((ROWS_PER_BAND, w), np.int32),
+    )
+
+
+@njit(cache=True)
+def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
+    """Set up every face of view v (:func:`_setup_face`) and bin them into bands: the CSR
+    (offsets, members) of :func:`_bin_bands`."""
+    n_faces = faces.shape[0]
+    for f in range(n_faces):
+        valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
+    n_bands = (resolution[0] + ROWS_PER_BAND - 1) // ROWS_PER_BAND
+    return _bin_bands(boxes, valid, 0, n_faces, n_bands)
+
+
+@njit(cache=True)
 def column_centers(w, dtype_like):
     """(W,) image-centered x of each column's center, ``c + ½ − W/2``, in dtype_like's dtype."""
     dt = dtype_like.dtype.type
@@ -256,19 +283,11 @@ def zbuffer(hv, faces, resolution, consts):
     n_views, n_faces = hv.shape[0], faces.shape[0]
     h, w = resolution[0], resolution[1]
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    coef = np.empty((n_faces, 12), hv.dtype)
-    span = np.empty((n_faces, 12), np.float64)
-    boxes = np.empty((n_faces, 4), np.int64)
-    valid = np.zeros(n_faces, np.bool_)
-    xcol = column_centers(w, hv)
-    best = np.empty((ROWS_PER_BAND, w), np.float32)
-    fid = np.empty((ROWS_PER_BAND, w), np.int32)
+    coef, span, boxes, valid, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
     face_id = np.empty((n_views, h, w), np.int32)
     n_covered = 0
     for v in range(n_views):
-        for f in range(n_faces):
-            valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
-        offsets, members = _bin_bands(boxes, valid, 0, n_faces, n_bands)
+        offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
         for band in range(n_bands):
             _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
@@ -1490,7 +1509,7 @@ def _render_forward(
     pixels (M,2,4).
 
     hv (B,V,3) homogeneous pixel coordinates; faces, topology (F,3) int64; resolution (2,)
-    int64 (H, W); consts (4,) near, far, 1/far, 1/near; normals, points (B|1,V,3); colors
+    int64 (H, W); consts (5,) near, far, 1/far, 1/near, cull; normals, points (B|1,V,3); colors
     (B|1,V,3) vertex colors or (0,V,3) for the constant gray; eye (B,3); light (B|1,3);
     shade (3,) float64: mode, gray, ambient (:func:`.cpu_kernels._shade_color`); background
     (B,H,W,3); antialias: whether to blend silhouettes. A texture, when uv_faces (F,3) has
@@ -1502,13 +1521,7 @@ def _render_forward(
     dt = hv.dtype.type
     mode, gray, ambient = int(shade[0]), dt(shade[1]), dt(shade[2])
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    coef = np.empty((n_faces, 12), hv.dtype)
-    span = np.empty((n_faces, 12), np.float64)
-    boxes = np.empty((n_faces, 4), np.int64)
-    valid = np.zeros(n_faces, np.bool_)
-    xcol = column_centers(w, hv)
-    best = np.empty((ROWS_PER_BAND, w), np.float32)
-    fid = np.empty((ROWS_PER_BAND, w), np.int32)
+    coef, span, boxes, valid, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
     depth = np.empty((h, w), hv.dtype)  # the current view's depth, for the pairs' near side
     proj, cw = _project(hv)
     flat_proj = proj.reshape((-1, 2))
@@ -1526,9 +1539,7 @@ def _render_forward(
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         t_view = min(v, n_tex_views - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
-        for f in range(n_faces):
-            valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
-        offsets, members = _bin_bands(boxes, valid, 0, n_faces, n_bands)
+        offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
         for band in range(n_bands):
             _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
@@ -1690,7 +1701,9 @@ def _render_backward(
                         grad_background[p, 0], grad_background[p, 1] = g0, g1
                         grad_background[p, 2] = g2
                     continue
-                # the unblended color's gradient through shading and barycentrics
+                # the unblended color's gradient through shading and barycentrics: first the
+                # forward's values again, written out here rather than in a helper (arrays in
+                # an inlined helper with branches cost reference counting per pixel)
                 a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, c)
                 b0, b1, b2, _ = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
                 x, y, z = _lerp3(normals, tn, a, b, k, b0, b1, b2)
