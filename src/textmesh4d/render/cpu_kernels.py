@@ -1614,6 +1614,19 @@ def _project_backward(hv, row, gx, gy, grad_hv):
         grad_hv[v, i, 1] += gy
 
 
+@njit(cache=True, inline="always")
+def _pixel_gradient(grad_rgb, corr, corr_pixel, order, next_corr, p):
+    """The gradient (3) of pixel p's unblended color: its rgb gradient plus the silhouette
+    corrections for p, taken from corr (rows order[next_corr:], sorted by corr_pixel) while
+    they are p's; and the next correction's position."""
+    g0, g1, g2 = grad_rgb[p, 0], grad_rgb[p, 1], grad_rgb[p, 2]
+    while next_corr < order.shape[0] and corr_pixel[order[next_corr]] == p:
+        q = order[next_corr]
+        g0, g1, g2 = g0 + corr[q, 0], g1 + corr[q, 1], g2 + corr[q, 2]
+        next_corr += 1
+    return g0, g1, g2, next_corr
+
+
 @njit(cache=True, error_model="numpy")
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
@@ -1674,82 +1687,85 @@ def _render_backward(
         t_view = min(v, n_tex_views - 1)
         glx = gly = glz = zero
         for r in range(h):
-            # gradient sums of the face the row is in, kept in registers: consecutive pixels
-            # mostly show the same face, and adding each pixel's share to the tables
-            # would chain every pixel's stores to the one before
-            run, ra, rb, rk = -1, 0, 0, 0
-            acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
-            for c in range(w + 1):
-                f = face_id[v, r, c] if c < w else -1
-                if f != run and run >= 0:
-                    _scatter_corners(grad_hv, v, ra, rb, rk, acc_hv)
-                    _scatter_corners(grad_normals, tn, ra, rb, rk, acc_n)
-                    if has_colors:
-                        _scatter_corners(grad_colors, tc, ra, rb, rk, acc_c)
-                    run = -1
-                    acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
-                if c == w:
-                    break
-                p = (v * h + r) * w + c
-                g0, g1, g2 = grad_rgb[p, 0], grad_rgb[p, 1], grad_rgb[p, 2]
-                while next_corr < order.shape[0] and corr_pixel[order[next_corr]] == p:
-                    q = order[next_corr]
-                    g0, g1, g2 = g0 + corr[q, 0], g1 + corr[q, 1], g2 + corr[q, 2]
-                    next_corr += 1
+            c = 0
+            while c < w:
+                f = face_id[v, r, c]
                 if f < 0:
+                    p = (v * h + r) * w + c
+                    g0, g1, g2, next_corr = _pixel_gradient(
+                        grad_rgb, corr, corr_pixel, order, next_corr, p
+                    )
                     if want_bg:
                         grad_background[p, 0], grad_background[p, 1] = g0, g1
                         grad_background[p, 2] = g2
+                    c += 1
                     continue
-                # the unblended color's gradient through shading and barycentrics: first the
-                # forward's values again, written out here rather than in a helper (arrays in
-                # an inlined helper with branches cost reference counting per pixel)
-                a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, c)
-                b0, b1, b2, _ = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
-                x, y, z = _lerp3(normals, tn, a, b, k, b0, b1, b2)
-                nx, ny, nz, length_m, length = _unit(x, y, z)
-                ar = ag = ab = gray
-                tu = tw = frac = zero
-                lo = 0
-                if has_colors:
-                    ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
-                elif has_texture:
-                    ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
-                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-                        x0, x1, x2, y0, y1, y2, b0, b1, b2,
-                    )  # fmt: skip
-                s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
-                gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
-                    mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
-                    g0, g1, g2, zero, zero, zero,
-                )  # fmt: skip
-                run, ra, rb, rk = f, a, b, k
-                gb0 = _dot_row(normals, tn, a, gx, gy, gz)
-                gb1 = _dot_row(normals, tn, b, gx, gy, gz)
-                gb2 = _dot_row(normals, tn, k, gx, gy, gz)
-                acc_n = _add9(acc_n, _spread(b0, b1, b2, gx, gy, gz))
-                if has_colors:
-                    gb0 += _dot_row(colors, tc, a, ga0, ga1, ga2)
-                    gb1 += _dot_row(colors, tc, b, ga0, ga1, ga2)
-                    gb2 += _dot_row(colors, tc, k, ga0, ga1, ga2)
-                    acc_c = _add9(acc_c, _spread(b0, b1, b2, ga0, ga1, ga2))
-                elif has_texture:
-                    g_u, g_v = _texture_backward_at(
-                        texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
+                # a run of pixels showing face f: its gradient sums stay in registers (adding
+                # each pixel's share to the tables would chain its stores to the pixel before),
+                # and the face's corner data can stay there too (no stores in the run)
+                end = c + 1
+                while end < w and face_id[v, r, end] == f:
+                    end += 1
+                acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
+                a, b, k = faces[f, 0], faces[f, 1], faces[f, 2]  # the run's corners
+                for cc in range(c, end):
+                    p = (v * h + r) * w + cc
+                    g0, g1, g2, next_corr = _pixel_gradient(
+                        grad_rgb, corr, corr_pixel, order, next_corr, p
                     )
-                    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
-                    gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
-                    gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
-                    gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
-                # the light's gradient sums over the whole view
-                glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
-                acc_hv = _add9(
-                    acc_hv,
-                    _bary_grad_at(
-                        hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0, gb1,
-                        gb2, zero,
-                    ),
-                )  # fmt: skip
+                    # the unblended color's gradient through shading and barycentrics: first
+                    # the forward's values again, written out here rather than in a helper
+                    # (arrays in an inlined helper with branches cost reference counting)
+                    a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, cc)
+                    b0, b1, b2, _ = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
+                    x, y, z = _lerp3(normals, tn, a, b, k, b0, b1, b2)
+                    nx, ny, nz, length_m, length = _unit(x, y, z)
+                    ar = ag = ab = gray
+                    tu = tw = frac = zero
+                    lo = 0
+                    if has_colors:
+                        ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
+                    elif has_texture:
+                        ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
+                            hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
+                            x0, x1, x2, y0, y1, y2, b0, b1, b2,
+                        )  # fmt: skip
+                    s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
+                    gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
+                        mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
+                        g0, g1, g2, zero, zero, zero,
+                    )  # fmt: skip
+                    gb0 = _dot_row(normals, tn, a, gx, gy, gz)
+                    gb1 = _dot_row(normals, tn, b, gx, gy, gz)
+                    gb2 = _dot_row(normals, tn, k, gx, gy, gz)
+                    acc_n = _add9(acc_n, _spread(b0, b1, b2, gx, gy, gz))
+                    if has_colors:
+                        gb0 += _dot_row(colors, tc, a, ga0, ga1, ga2)
+                        gb1 += _dot_row(colors, tc, b, ga0, ga1, ga2)
+                        gb2 += _dot_row(colors, tc, k, ga0, ga1, ga2)
+                        acc_c = _add9(acc_c, _spread(b0, b1, b2, ga0, ga1, ga2))
+                    elif has_texture:
+                        g_u, g_v = _texture_backward_at(
+                            texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
+                        )
+                        c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
+                        gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
+                        gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
+                        gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
+                    # the light's gradient sums over the whole view
+                    glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
+                    acc_hv = _add9(
+                        acc_hv,
+                        _bary_grad_at(
+                            hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0,
+                            gb1, gb2, zero,
+                        ),
+                    )  # fmt: skip
+                _scatter_corners(grad_hv, v, a, b, k, acc_hv)
+                _scatter_corners(grad_normals, tn, a, b, k, acc_n)
+                if has_colors:
+                    _scatter_corners(grad_colors, tc, a, b, k, acc_c)
+                c = end
         grad_light[tl, 0] += glx
         grad_light[tl, 1] += gly
         grad_light[tl, 2] += glz
