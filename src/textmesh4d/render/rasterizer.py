@@ -56,6 +56,11 @@ _LOW32 = 0xFFFFFFFF
 Backend = Literal["auto", "torch", "numba"]
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 
+MAX_MIP_LEVEL = 16
+"""Default number of mip levels past the texture itself (:func:`texture`)."""
+MAX_WALK = 32
+"""Default number of faces :func:`antialias` follows toward a silhouette edge."""
+
 
 @dataclass
 class Fragments:
@@ -321,6 +326,22 @@ def _zbuffer(
     return keys
 
 
+def zbuffer_consts(near: float, far: float, cull_backfaces: bool, dtype) -> np.ndarray:
+    """(5,) the depth range and culling of the compiled z-buffer: near, far, 1/far, 1/near,
+    and 1 to cull faces seen from behind, in the dtype of the coordinates."""
+    return np.array([near, far, 1.0 / far, 1.0 / near, float(cull_backfaces)], dtype=dtype)
+
+
+def face_topology(faces: Tensor, kernels: ModuleType | None) -> Tensor:
+    """(F,3) long :func:`edge_topology` of faces (F,3), by the compiled kernel when
+    ``kernels`` (:func:`cpu_kernels_for`) is given."""
+    if kernels is not None and len(faces):
+        return torch.from_numpy(
+            kernels.edge_topology(faces.contiguous().numpy(), int(faces.max()) + 1)
+        )
+    return edge_topology(faces)
+
+
 def check_face_indices(faces: Tensor, n_verts: int) -> None:
     """Raise :class:`RenderError` unless every index of faces (F,3) lies in [0, n_verts)."""
     if len(faces) and (int(faces.min()) < 0 or int(faces.max()) >= n_verts):
@@ -409,9 +430,7 @@ def rasterize(
                 hv_np,
                 faces.numpy(),
                 np.array([h, w], dtype=np.int64),
-                np.array(
-                    [near, far, 1.0 / far, 1.0 / near, float(cull_backfaces)], dtype=hv_np.dtype
-                ),
+                zbuffer_consts(near, far, cull_backfaces, hv_np.dtype),
             )
         )
     else:
@@ -565,7 +584,7 @@ def texture(
     uv_dc: Tensor | None = None,
     uv_dr: Tensor | None = None,
     wrap: str = "repeat",
-    max_mip_level: int = 16,
+    max_mip_level: int = MAX_MIP_LEVEL,
 ) -> Tensor:
     """Sample texture tex (Ht,Wt,C) or (B,Ht,Wt,C) at texture coordinates uv (N,2).
 
@@ -658,7 +677,7 @@ def antialias(
     faces: Tensor,
     *,
     topology: Tensor | None = None,
-    max_walk: int = 32,
+    max_walk: int = MAX_WALK,
     backend: Backend = "auto",
 ) -> Tensor:
     """Blend color (B,H,W,C) across silhouette edges with analytic coverage.
@@ -686,12 +705,8 @@ def antialias(
         pos = pos[None]
     faces = faces.long().to(color.device)
     kernels = cpu_kernels_for(color, backend)
-    if topology is None and kernels is not None and len(faces):
-        topology = torch.from_numpy(
-            kernels.edge_topology(faces.contiguous().numpy(), int(faces.max()) + 1)
-        )
-    elif topology is None:
-        topology = edge_topology(faces)
+    if topology is None:
+        topology = face_topology(faces, kernels)
     n_faces = faces.shape[0]
     face_id = frags.face_id.reshape(-1)
     depth = torch.full((b * h * w,), math.inf, dtype=frags.view_depth.dtype, device=color.device)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -225,17 +226,13 @@ def _render_compiled(
     n_verts = verts.shape[1]
     hv = raster.homogeneous_pixels(pos, (h, w))  # (B,V,3), autograd on
     normals = kernels.VertexNormals.apply(verts, faces)
-    if antialias and len(faces):
-        topology = torch.from_numpy(kernels.edge_topology(faces.contiguous().numpy(), n_verts))
-    else:
-        topology = torch.full_like(faces, -1)
-    near, far = cams.near, cams.far
+    topology = raster.face_topology(faces, kernels) if antialias else torch.full_like(faces, -1)
     if textured is None:
         texels, levels, size = verts.new_empty((0, 3)), torch.zeros((1, 3), dtype=torch.long), None
         uvs, uv_faces = verts.new_empty((0, 2)), faces.new_empty((0, 3))
     else:
         tex, uvs, uv_faces = textured
-        texels, levels = raster.mip_levels(tex, 16)
+        texels, levels = raster.mip_levels(tex, raster.MAX_MIP_LEVEL)
         size = (tex.shape[2], tex.shape[1])
     rgb, alpha, face_id = kernels.RenderPass.apply(
         hv,
@@ -252,11 +249,11 @@ def _render_compiled(
         uv_faces,
         levels,
         torch.tensor(size or (1, 1), dtype=verts.dtype),
-        torch.tensor([near, far, 1.0 / far, 1.0 / near, float(cull)], dtype=verts.dtype),
+        torch.from_numpy(raster.zbuffer_consts(cams.near, cams.far, cull, np.float64)),
         _shade_consts(shading, ambient, kernels),
         (h, w),
         antialias,
-        32,
+        raster.MAX_WALK,
     )
 
     def geometry() -> tuple[Tensor, Tensor, Tensor]:
@@ -264,11 +261,9 @@ def _render_compiled(
         pixel = (flat >= 0).nonzero().squeeze(1)
         face = flat.index_select(0, pixel).long()
         bary, depth = kernels.Barycentrics.apply(hv, faces, face, pixel, (h, w))
-        corners = faces.index_select(0, face)
-        if normals.shape[0] > 1:  # per-view normals: rows of view b start at b·V
-            corners = corners + (torch.div(pixel, h * w, rounding_mode="floor") * n_verts)[:, None]
+        frags = Fragments(pixel, face, bary, None, None, depth, batch, (h, w))
         normal = torch.nn.functional.normalize(
-            kernels.interpolate_values(bary, normals.reshape(-1, 3), corners), dim=-1, eps=1e-20
+            interpolate_fragments(normals, frags, faces, backend="numba"), dim=-1, eps=1e-20
         )
         images = kernels.GeometryImage.apply(normal, depth, pixel, (batch, h, w))
         return images[..., :3], images[..., 3:], face_id.long()
