@@ -103,17 +103,11 @@ def _worker(
     if method == "ours":
         from textmesh4d.render import render
 
+        options = {"shading": "lambert", "cull_backfaces": cull, "backend": backend}
+
         def forward():
             with torch.no_grad():
-                render(
-                    vertices,
-                    faces,
-                    cams,
-                    vertex_colors=colors,
-                    shading="lambert",
-                    cull_backfaces=cull,
-                    backend=backend,
-                )
+                render(vertices, faces, cams, vertex_colors=colors, **options)
 
         grad = torch.rand(
             batch, resolution, resolution, 3, generator=torch.Generator().manual_seed(1)
@@ -122,15 +116,7 @@ def _worker(
         def forward_backward():
             v = vertices.clone().requires_grad_(True)
             c = colors.clone().requires_grad_(True)
-            out = render(
-                v,
-                faces,
-                cams,
-                vertex_colors=c,
-                shading="lambert",
-                cull_backfaces=cull,
-                backend=backend,
-            )
+            out = render(v, faces, cams, vertex_colors=c, **options)
             out.rgb.backward(grad)
 
         sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)

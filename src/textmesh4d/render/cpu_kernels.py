@@ -780,8 +780,6 @@ def antialias_apply(color, proj, pairs, resolution, out):
     w, hw = resolution[1], resolution[0] * resolution[1]
     half = proj.dtype.type(0.5)
     for k in range(pairs.shape[0]):
-        if pairs[k, 2] < 0:
-            continue
         t = _crossing(proj, pairs, k, w, hw)[0]
         p_in, p_out = pairs[k, 0], pairs[k, 1]
         if t > half:
@@ -800,8 +798,6 @@ def antialias_backward(color, proj, pairs, resolution, grad_out, grad_color, gra
     dt = proj.dtype.type
     half, zero, one = dt(0.5), dt(0.0), dt(1.0)
     for k in range(pairs.shape[0]):
-        if pairs[k, 2] < 0:
-            continue
         t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing(proj, pairs, k, w, hw)
         p_in, p_out = pairs[k, 0], pairs[k, 1]
         g_t = zero
