@@ -61,6 +61,10 @@ from torch import Tensor
 ROWS_PER_BAND = 8
 """Image rows per rasterization task (a task owns its rows: tasks are independent)."""
 
+LANES = 16
+"""Columns the z-buffer tests at once, branch-free (two AVX2 or one AVX-512 vector of float32);
+its row work arrays have this many columns beyond the image."""
+
 
 @njit(cache=True, inline="always")
 def _setup_face(hv, faces, v, f, resolution, consts, g, coef, span, boxes):
@@ -172,13 +176,15 @@ def _bin_bands(boxes, valid, base, n_faces, n_bands):
 
 @njit(cache=True)
 def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xcol, best, fid):
-    """Z-buffer of one band of rows: fid (ROWS_PER_BAND, W) int32 gets the visible face (−1
-    where none), best the float32 inverse depth of it (work space).
+    """Z-buffer of one band of rows: fid (ROWS_PER_BAND, W + LANES) int32 gets the visible face
+    (−1 where none) in its first W columns, best the float32 inverse depth of it (work space).
 
-    Columns of a row are bounded by the face's span lines, then every pixel is tested
-    exactly: all three ``D_i = (E_i1·y + E_i2) + E_i0·x ≥ 0``, the inverse depth
-    ``(P_0·x + P_1·y) + P_2`` within [1/far, 1/near], nearest wins (ties: the lower face,
-    which comes first). xcol (W,): the image-centered x of each column's center.
+    Every pixel of a face's box row is tested exactly: all three ``D_i = (E_i1·y + E_i2) +
+    E_i0·x ≥ 0``, the inverse depth ``(P_0·x + P_1·y) + P_2`` within [1/far, 1/near], nearest
+    wins (ties: the lower face, which comes first). The columns are tested :data:`LANES` at a
+    time without branches, which the compiler turns into vector instructions; rows of boxes
+    wider than two chunks are first narrowed to the face's span lines. xcol (W + LANES,): the
+    image-centered x of each column's center.
     """
     dt = coef.dtype.type
     inv_lo, inv_hi = consts[2], consts[3]
@@ -207,45 +213,51 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
             row1 = ey1 * y + ez1
             row2 = ey2 * y + ez2
             py_y = py * y
-            yd = float(y)
-            lo = max(
-                max(span[g, 0] * yd + span[g, 3], span[g, 1] * yd + span[g, 4]),
-                span[g, 2] * yd + span[g, 5],
-            )
-            hi = min(
-                min(span[g, 6] * yd + span[g, 9], span[g, 7] * yd + span[g, 10]),
-                span[g, 8] * yd + span[g, 11],
-            )
             cs, ce = c0, c1
-            if lo > cs:  # also false for NaN: the box stays
-                cs = int(math.ceil(lo)) if lo < c1 + 1 else c1 + 1
-            if hi < ce:
-                ce = int(math.floor(hi)) if hi > c0 - 1 else c0 - 1
-            i = r - row_lo
-            for c in range(cs, ce + 1):
-                x = xcol[c]
-                if row0 + ex0 * x < 0 or row1 + ex1 * x < 0 or row2 + ex2 * x < 0:
-                    continue
-                inv = (px * x + py_y) + pz
-                key = np.float32(inv)
-                if inv >= inv_lo and inv <= inv_hi and key > best[i, c]:
-                    best[i, c] = key
-                    fid[i, c] = face
+            if c1 - c0 >= 2 * LANES:
+                yd = float(y)
+                lo = max(
+                    max(span[g, 0] * yd + span[g, 3], span[g, 1] * yd + span[g, 4]),
+                    span[g, 2] * yd + span[g, 5],
+                )
+                hi = min(
+                    min(span[g, 6] * yd + span[g, 9], span[g, 7] * yd + span[g, 10]),
+                    span[g, 8] * yd + span[g, 11],
+                )
+                if lo > cs:  # also false for NaN: the box stays
+                    cs = int(math.ceil(lo)) if lo < c1 + 1 else c1 + 1
+                if hi < ce:
+                    ce = int(math.floor(hi)) if hi > c0 - 1 else c0 - 1
+            # unsigned indices: numba's negative-index wraparound would keep the chunk scalar
+            i = np.uint64(r - row_lo)
+            stop = np.uint64(ce + 1)
+            for start in range(cs, ce + 1, LANES):
+                first = np.uint64(start)
+                for j in range(np.uint64(LANES)):
+                    c = first + j
+                    x = xcol[c]
+                    inv = (px * x + py_y) + pz
+                    key = np.float32(inv)
+                    old = best[i, c]
+                    hit = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
+                    hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (key > old) & (c < stop)
+                    best[i, c] = key if hit else old
+                    fid[i, c] = face if hit else fid[i, c]
 
 
 @njit(cache=True)
 def _zbuffer_workspace(hv, n_faces, w):
     """Work arrays of the z-buffer for F faces and W columns: coef (F,12), span (F,12), boxes
-    (F,4), valid (F,) (see :func:`_setup_face`), the column centers (W,) and the band's
-    inverse depths and face ids (ROWS_PER_BAND, W)."""
+    (F,4), valid (F,) (see :func:`_setup_face`), the column centers (W + LANES,) and the band's
+    inverse depths and face ids (ROWS_PER_BAND, W + LANES)."""
     return (
         np.empty((n_faces, 12), hv.dtype),
         np.empty((n_faces, 12), np.float64),
         np.empty((n_faces, 4), np.int64),
         np.zeros(n_faces, np.bool_),
         column_centers(w, hv),
-        np.empty((ROWS_PER_BAND, w), np.float32),
-        np.empty((ROWS_PER_BAND, w), np.int32),
+        np.empty((ROWS_PER_BAND, w + LANES), np.float32),
+        np.empty((ROWS_PER_BAND, w + LANES), np.int32),
     )
 
 
@@ -262,10 +274,11 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
 
 @njit(cache=True)
 def column_centers(w, dtype_like):
-    """(W,) image-centered x of each column's center, ``c + ½ − W/2``, in dtype_like's dtype."""
+    """(W + LANES,) image-centered x of each column's center, ``c + ½ − W/2``, in dtype_like's
+    dtype (the columns past the image pad the z-buffer's last chunk)."""
     dt = dtype_like.dtype.type
-    xcol = np.empty(w, dtype_like.dtype)
-    for c in range(w):
+    xcol = np.empty(w + LANES, dtype_like.dtype)
+    for c in range(w + LANES):
         xcol[c] = dt(c + 0.5 - w / 2.0)
     return xcol
 
@@ -400,35 +413,6 @@ def _bary_backward_at(
     (g0, g1, g2) and view depth (gz) of one fragment."""
     g = _bary_grad_at(hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, g0, g1, g2, gz)
     _scatter_corners(grad_hv, v, a, b, k, g)
-
-
-@njit(cache=True, inline="always")
-def _add9(acc, g):
-    """The element-wise sum of two 9-tuples (gradient sums kept in registers)."""
-    return (
-        acc[0] + g[0],
-        acc[1] + g[1],
-        acc[2] + g[2],
-        acc[3] + g[3],
-        acc[4] + g[4],
-        acc[5] + g[5],
-        acc[6] + g[6],
-        acc[7] + g[7],
-        acc[8] + g[8],
-    )
-
-
-@njit(cache=True, inline="always")
-def _dot_row(table, t, row, gx, gy, gz):
-    """table[t, row]·(gx, gy, gz)."""
-    return table[t, row, 0] * gx + table[t, row, 1] * gy + table[t, row, 2] * gz
-
-
-@njit(cache=True, inline="always")
-def _spread(b0, b1, b2, gx, gy, gz):
-    """The 9-tuple (channel-major, as :func:`_scatter_corners` takes it) of b_i·g for the
-    three corners: a gradient g shared by the corners in proportion to their barycentrics."""
-    return b0 * gx, b1 * gx, b2 * gx, b0 * gy, b1 * gy, b2 * gy, b0 * gz, b1 * gz, b2 * gz
 
 
 @njit(cache=True)
@@ -1068,8 +1052,8 @@ def _bilinear(texels, levels, lv, tv, u, v):
     dt = type(u)
     x = u * dt(lw) - dt(0.5)
     y = (dt(1.0) - v) * dt(lh) - dt(0.5)
-    xf, yf = math.floor(x), math.floor(y)
-    fx, fy = x - xf, y - yf
+    xf, yf = math.floor(x), math.floor(y)  # int64
+    fx, fy = x - dt(xf), y - dt(yf)  # stays in u's dtype
     xa, ya = int(xf) % lw, int(yf) % lh
     xb, yb = (xa + 1) % lw, (ya + 1) % lh
     base = offset + tv * lh * lw
@@ -1096,9 +1080,12 @@ def _mip_choice(levels, wt, ht, udc, vdc, udr, vdr):
     fp = max(
         math.sqrt((udc * wt) ** 2 + (vdc * ht) ** 2), math.sqrt((udr * wt) ** 2 + (vdr * ht) ** 2)
     )
-    lod = min(max(math.log2(max(fp, type(udc)(1e-12))), type(udc)(0.0)), type(udc)(n_levels - 1))
+    dt = type(udc)
+    # math.log2 returns float64: cast back, or everything downstream of the albedo (and the
+    # kernels' sums) would be promoted to float64 in a float32 render
+    lod = dt(min(max(math.log2(max(fp, dt(1e-12))), 0.0), n_levels - 1.0))
     lo = min(int(math.floor(lod)), n_levels - 2)
-    return lo, lod - type(udc)(lo)
+    return lo, lod - dt(lo)
 
 
 @njit(cache=True, inline="always")
@@ -1494,6 +1481,62 @@ def _project(hv):
     return proj, cw
 
 
+@njit(cache=True, inline="always")
+def _run_start(hv, faces, f, v, r, c):
+    """Set-up of a run: the pixels of row r from column c on that show face f of view v.
+
+    Returns the corners a, b, k, the center (pr, pc) of the run's first pixel, the corners'
+    homogeneous coordinates shifted to that center (x_i, y_i, as :func:`_edges_at`), the edge
+    functions there ``d_i = x_j·y_k − y_j·x_k`` (as :func:`_bary_at`), their step per pixel to
+    the right ``q_i = ∂d_i/∂c = y_j·w_k − w_j·y_k`` (y_i is the same along a row) and the
+    corners' clip w. At step t of the run the edge functions are ``d_i + t·q_i``: within a row
+    they are linear in the column.
+    """
+    a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, c)
+    wa, wb, wk = hv[v, a, 2], hv[v, b, 2], hv[v, k, 2]
+    return (
+        a, b, k, pr, pc, x0, x1, x2, y0, y1, y2,
+        x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1,
+        y1 * wk - wb * y2, y2 * wa - wk * y0, y0 * wb - wa * y1,
+        wa, wb, wk,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _plane(table, t, a, b, k, d0, d1, d2, q0, q1, q2, ch):
+    """(Σ d_i·A_i, Σ q_i·A_i) for channel ch of table (B|1,V,3) row t at the corners a, b, k:
+    the barycentric numerator of the attribute at a run's first pixel and its step per
+    pixel (the attribute at step t is ``(P_0 + t·P_1) / Σ(d_i + t·q_i)``)."""
+    ta, tb, tk = table[t, a, ch], table[t, b, ch], table[t, k, ch]
+    return d0 * ta + d1 * tb + d2 * tk, q0 * ta + q1 * tb + q2 * tk
+
+
+@njit(cache=True, inline="always")
+def _plane3(table, t, a, b, k, d0, d1, d2, q0, q1, q2):
+    """The three channels' :func:`_plane` pairs, channel-major (6)."""
+    return (
+        _plane(table, t, a, b, k, d0, d1, d2, q0, q1, q2, 0)
+        + _plane(table, t, a, b, k, d0, d1, d2, q0, q1, q2, 1)
+        + _plane(table, t, a, b, k, d0, d1, d2, q0, q1, q2, 2)
+    )
+
+
+@njit(cache=True, inline="always")
+def _run_pixel(t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez):
+    """Step t of a run (:func:`_run_start`) with the normal and point planes pn, pp
+    (:func:`_plane3`) and the eye (ex, ey, ez): (1/Σd, the barycentrics (3), the interpolated
+    normal x (3), its unit n (3), max(|x|, eps), |x| (as :func:`_unit`), and −1 where n points
+    away from the eye, else +1)."""
+    e0, e1, e2 = d0 + t * q0, d1 + t * q1, d2 + t * q2
+    inv = type(t)(1.0) / (e0 + e1 + e2)
+    x, y, z = (pn[0] + t * pn[1]) * inv, (pn[2] + t * pn[3]) * inv, (pn[4] + t * pn[5]) * inv
+    nx, ny, nz, m, length = _unit(x, y, z)
+    px, py, pz = (pp[0] + t * pp[1]) * inv, (pp[2] + t * pp[3]) * inv, (pp[4] + t * pp[5]) * inv
+    dot = nx * (ex - px) + ny * (ey - py) + nz * (ez - pz)
+    sgn = type(t)(-1.0 if dot < 0 else 1.0)
+    return inv, e0 * inv, e1 * inv, e2 * inv, x, y, z, nx, ny, nz, m, length, sgn
+
+
 @njit(cache=True, error_model="numpy")
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
@@ -1526,7 +1569,7 @@ def _render_forward(
     pairs = np.empty((1024, 4), np.int64)
     n_pairs = 0
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
-    half = dt(0.5)
+    half, zero = dt(0.5), dt(0.0)
     has_colors = colors.shape[0] > 0
     has_texture = uv_faces.shape[0] > 0
     n_tex_views = _texture_views(texels, levels)
@@ -1535,36 +1578,58 @@ def _render_forward(
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         t_view = min(v, n_tex_views - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
+        ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
         for band in range(n_bands):
             _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
             for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
-                for c in range(w):
+                c = 0
+                while c < w:
                     f = fid[r - row_lo, c]
-                    face_id[v, r, c] = f
-                    p = (v * h + r) * w + c
                     if f < 0:
-                        depth[r, c] = np.inf
+                        p = (v * h + r) * w + c
+                        face_id[v, r, c], depth[r, c] = -1, np.inf
                         rgb[p, 0], rgb[p, 1] = background[v, r, c, 0], background[v, r, c, 1]
                         rgb[p, 2], alpha[p] = background[v, r, c, 2], 0.0
+                        c += 1
                         continue
-                    a, b, k, _, _, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, c)
-                    b0, b1, b2, z = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
-                    depth[r, c] = z
-                    x, y, zn = _lerp3(normals, tn, a, b, k, b0, b1, b2)
-                    nx, ny, nz, _, _ = _unit(x, y, zn)
-                    ar = ag = ab = gray
+                    # a run of pixels showing face f: attributes are linear along it in the
+                    # barycentric numerators, set up once per run
+                    end = c + 1
+                    while end < w and fid[r - row_lo, end] == f:
+                        end += 1
+                    a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
+                        _run_start(hv, faces, f, v, r, c)
+                    )
+                    pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
+                    pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
+                    pa = (zero, zero, zero, zero, zero, zero)
                     if has_colors:
-                        ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
-                    elif has_texture:
-                        ar, ag, ab, _, _, _, _ = _texture_albedo_at(
-                            hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-                            x0, x1, x2, y0, y1, y2, b0, b1, b2,
-                        )  # fmt: skip
-                    s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
-                    cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
-                    rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
+                        pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
+                    for cc in range(c, end):
+                        t = dt(cc - c)
+                        inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
+                            t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                        )
+                        face_id[v, r, cc] = f
+                        depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
+                        ar = ag = ab = gray
+                        if has_colors:
+                            ar = (pa[0] + t * pa[1]) * inv
+                            ag = (pa[2] + t * pa[3]) * inv
+                            ab = (pa[4] + t * pa[5]) * inv
+                        elif has_texture:
+                            ar, ag, ab, _, _, _, _ = _texture_albedo_at(
+                                hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b,
+                                k, x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
+                            )  # fmt: skip
+                        cr, cg, cb = _shade_color(
+                            mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab
+                        )
+                        p = (v * h + r) * w + cc
+                        rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
+                    c = end
         if not antialias:
             continue
         _face_orientation(proj, cw, v, faces, orient, front)
@@ -1621,6 +1686,74 @@ def _pixel_gradient(grad_rgb, corr, corr_pixel, order, next_corr, p):
         g0, g1, g2 = g0 + corr[q, 0], g1 + corr[q, 1], g2 + corr[q, 2]
         next_corr += 1
     return g0, g1, g2, next_corr
+
+
+@njit(cache=True, inline="always")
+def _corner_sums(table, t, row, sx, sy, sz, tx, ty, tz, sm, tm):
+    """(E, F) of a run's corner through the normals table (B|1,V,3) row t: its value ·
+    (sx, sy, sz) − sm and · (tx, ty, tz) − tm."""
+    return (
+        table[t, row, 0] * sx + table[t, row, 1] * sy + table[t, row, 2] * sz - sm,
+        table[t, row, 0] * tx + table[t, row, 1] * ty + table[t, row, 2] * tz - tm,
+    )
+
+
+@njit(cache=True, inline="always")
+def _add_corner_sums(ef, table, t, row, s0, s1, s2, t0, t1, t2):
+    """(E, F) of :func:`_corner_sums` plus the albedo table's share."""
+    return (
+        ef[0] + table[t, row, 0] * s0 + table[t, row, 1] * s1 + table[t, row, 2] * s2,
+        ef[1] + table[t, row, 0] * t0 + table[t, row, 1] * t1 + table[t, row, 2] * t2,
+    )
+
+
+@njit(cache=True, inline="always")
+def _add_uv_sums(ef, uvs, row, su, sv, tu, tv):
+    """(E, F) of :func:`_corner_sums` plus the texture coordinates' share (uvs (T,2) row)."""
+    return ef[0] + uvs[row, 0] * su + uvs[row, 1] * sv, ef[1] + uvs[row, 0] * tu + uvs[row, 1] * tv
+
+
+@njit(cache=True, inline="always")
+def _scatter_plane(grad, t, a, b, k, d0, d1, d2, q0, q1, q2, sx, sy, sz, tx, ty, tz):
+    """grad[t, corner] += Σ over a run of b_corner·g, which is d_i·(sx, sy, sz) + q_i·(tx, ty,
+    tz) for the run's sums of g/s_t and t·g/s_t (:func:`_run_start`)."""
+    grad[t, a, 0] += d0 * sx + q0 * tx
+    grad[t, a, 1] += d0 * sy + q0 * ty
+    grad[t, a, 2] += d0 * sz + q0 * tz
+    grad[t, b, 0] += d1 * sx + q1 * tx
+    grad[t, b, 1] += d1 * sy + q1 * ty
+    grad[t, b, 2] += d1 * sz + q1 * tz
+    grad[t, k, 0] += d2 * sx + q2 * tx
+    grad[t, k, 1] += d2 * sy + q2 * ty
+    grad[t, k, 2] += d2 * sz + q2 * tz
+
+
+@njit(cache=True, inline="always")
+def _run_bary_backward(grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, wb, wk, ea, eb, ek):
+    """Add to grad_hv (B,V,3) the gradient of a run's barycentrics w.r.t. its corners' (X, Y, w)
+    from the sums E_i = Σ e_i, F_i = Σ t·e_i (ea, eb, ek) of e_i = ∂L/∂d_i over the run.
+
+    Per pixel (as :func:`_bary_grad_at`) ∂L/∂X_a = e_1·(−y_2) + e_2·y_1 with y_i constant along
+    the row; ∂L/∂Y_a = e_1·x_2 − e_2·x_1 with x_i = x_i(0) − t·w_i; ∂L/∂w_i = −pc·∂L/∂X_i −
+    pr·∂L/∂Y_i with pc = pc(0) + t: all sums over the run follow from E and F.
+    """
+    e0, f0 = ea
+    e1, f1 = eb
+    e2, f2 = ek
+    gx0, gx1, gx2 = y1 * e2 - y2 * e1, y2 * e0 - y0 * e2, y0 * e1 - y1 * e0
+    hx0, hx1, hx2 = y1 * f2 - y2 * f1, y2 * f0 - y0 * f2, y0 * f1 - y1 * f0  # Σ t·∂L/∂X_i
+    gy0 = (x2 * e1 - wk * f1) - (x1 * e2 - wb * f2)
+    gy1 = (x0 * e2 - wa * f2) - (x2 * e0 - wk * f0)
+    gy2 = (x1 * e0 - wb * f0) - (x0 * e1 - wa * f1)
+    grad_hv[v, a, 0] += gx0
+    grad_hv[v, b, 0] += gx1
+    grad_hv[v, k, 0] += gx2
+    grad_hv[v, a, 1] += gy0
+    grad_hv[v, b, 1] += gy1
+    grad_hv[v, k, 1] += gy2
+    grad_hv[v, a, 2] += -(pc * gx0 + hx0) - pr * gy0
+    grad_hv[v, b, 2] += -(pc * gx1 + hx1) - pr * gy1
+    grad_hv[v, k, 2] += -(pc * gx2 + hx2) - pr * gy2
 
 
 @njit(cache=True, error_model="numpy")
@@ -1681,6 +1814,7 @@ def _render_backward(
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         t_view = min(v, n_tex_views - 1)
+        ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         glx = gly = glz = zero
         for r in range(h):
             c = 0
@@ -1696,71 +1830,111 @@ def _render_backward(
                         grad_background[p, 2] = g2
                     c += 1
                     continue
-                # a run of pixels showing face f: its gradient sums stay in registers (adding
-                # each pixel's share to the tables would chain its stores to the pixel before),
-                # and the face's corner data can stay there too (no stores in the run)
+                # a run of pixels showing face f (:func:`_run_start`). Along it the
+                # barycentrics are (d_i + t·q_i)/s_t, so every gradient the run adds to the
+                # corners is a combination of a few sums over it, kept in registers: of
+                # g/s_t and t·g/s_t for the normal's and the albedo's (or uv's) gradients g,
+                # and for m = Σ_i b_i·∂L/∂b_i (the mean the barycentrics' backward removes)
                 end = c + 1
                 while end < w and face_id[v, r, end] == f:
                     end += 1
-                acc_hv = acc_n = acc_c = (zero, zero, zero, zero, zero, zero, zero, zero, zero)
-                a, b, k = faces[f, 0], faces[f, 1], faces[f, 2]  # the run's corners
+                a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
+                    _run_start(hv, faces, f, v, r, c)
+                )
+                pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
+                pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
+                pa = (zero, zero, zero, zero, zero, zero)
+                if has_colors:
+                    pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
+                sx = sy = sz = tx = ty = tz = zero  # the normal's
+                s0 = s1 = s2 = t0 = t1 = t2 = zero  # the albedo's (vertex colors) or uv's
+                sm = tm = zero
                 for cc in range(c, end):
                     p = (v * h + r) * w + cc
                     g0, g1, g2, next_corr = _pixel_gradient(
                         grad_rgb, corr, corr_pixel, order, next_corr, p
                     )
-                    # the unblended color's gradient through shading and barycentrics: first
-                    # the forward's values again, written out here rather than in a helper
-                    # (arrays in an inlined helper with branches cost reference counting)
-                    a, b, k, pr, pc, x0, x1, x2, y0, y1, y2 = _edges_at(hv, faces, f, v, r, cc)
-                    b0, b1, b2, _ = _bary_at(hv, v, a, b, k, x0, x1, x2, y0, y1, y2)
-                    x, y, z = _lerp3(normals, tn, a, b, k, b0, b1, b2)
-                    nx, ny, nz, length_m, length = _unit(x, y, z)
+                    # the forward's values again (written out here rather than in a helper:
+                    # arrays in an inlined helper with branches cost reference counting)
+                    t = dt(cc - c)
+                    inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
+                        t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                    )
                     ar = ag = ab = gray
                     tu = tw = frac = zero
                     lo = 0
                     if has_colors:
-                        ar, ag, ab = _lerp3(colors, tc, a, b, k, b0, b1, b2)
+                        ar = (pa[0] + t * pa[1]) * inv
+                        ag = (pa[2] + t * pa[3]) * inv
+                        ab = (pa[4] + t * pa[5]) * inv
                     elif has_texture:
                         ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
                             hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-                            x0, x1, x2, y0, y1, y2, b0, b1, b2,
+                            x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
                         )  # fmt: skip
-                    s = _facing(tp, v, a, b, k, b0, b1, b2, points, eye, nx, ny, nz)
                     gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                         mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
                         g0, g1, g2, zero, zero, zero,
                     )  # fmt: skip
-                    gb0 = _dot_row(normals, tn, a, gx, gy, gz)
-                    gb1 = _dot_row(normals, tn, b, gx, gy, gz)
-                    gb2 = _dot_row(normals, tn, k, gx, gy, gz)
-                    acc_n = _add9(acc_n, _spread(b0, b1, b2, gx, gy, gz))
-                    if has_colors:
-                        gb0 += _dot_row(colors, tc, a, ga0, ga1, ga2)
-                        gb1 += _dot_row(colors, tc, b, ga0, ga1, ga2)
-                        gb2 += _dot_row(colors, tc, k, ga0, ga1, ga2)
-                        acc_c = _add9(acc_c, _spread(b0, b1, b2, ga0, ga1, ga2))
-                    elif has_texture:
-                        g_u, g_v = _texture_backward_at(
-                            texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
-                        )
-                        c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
-                        gb0 += uvs[c0, 0] * g_u + uvs[c0, 1] * g_v
-                        gb1 += uvs[c1, 0] * g_u + uvs[c1, 1] * g_v
-                        gb2 += uvs[c2, 0] * g_u + uvs[c2, 1] * g_v
                     # the light's gradient sums over the whole view
                     glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
-                    acc_hv = _add9(
-                        acc_hv,
-                        _bary_grad_at(
-                            hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, b0, b1, b2, gb0,
-                            gb1, gb2, zero,
-                        ),
-                    )  # fmt: skip
-                _scatter_corners(grad_hv, v, a, b, k, acc_hv)
-                _scatter_corners(grad_normals, tn, a, b, k, acc_n)
+                    mean = gx * x + gy * y + gz * z
+                    if has_colors:
+                        mean += ga0 * ar + ga1 * ag + ga2 * ab
+                    elif has_texture:
+                        ga0, ga1 = _texture_backward_at(
+                            texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
+                        )
+                        ga2 = zero
+                        mean += ga0 * tu + ga1 * tw
+                    gx, gy, gz, ga0, ga1, ga2, mean = (
+                        gx * inv,
+                        gy * inv,
+                        gz * inv,
+                        ga0 * inv,
+                        ga1 * inv,
+                        ga2 * inv,
+                        mean * inv,
+                    )
+                    sx, sy, sz, tx, ty, tz = (
+                        sx + gx,
+                        sy + gy,
+                        sz + gz,
+                        tx + t * gx,
+                        ty + t * gy,
+                        tz + t * gz,
+                    )
+                    s0, s1, s2, t0, t1, t2 = (
+                        s0 + ga0,
+                        s1 + ga1,
+                        s2 + ga2,
+                        t0 + t * ga0,
+                        t1 + t * ga1,
+                        t2 + t * ga2,
+                    )
+                    sm, tm = sm + mean, tm + t * mean
+                # e_i = (∂L/∂b_i − m)/s per pixel, summed (E) and t-weighted (F) over the run
+                ea = _corner_sums(normals, tn, a, sx, sy, sz, tx, ty, tz, sm, tm)
+                eb = _corner_sums(normals, tn, b, sx, sy, sz, tx, ty, tz, sm, tm)
+                ek = _corner_sums(normals, tn, k, sx, sy, sz, tx, ty, tz, sm, tm)
                 if has_colors:
-                    _scatter_corners(grad_colors, tc, a, b, k, acc_c)
+                    ea = _add_corner_sums(ea, colors, tc, a, s0, s1, s2, t0, t1, t2)
+                    eb = _add_corner_sums(eb, colors, tc, b, s0, s1, s2, t0, t1, t2)
+                    ek = _add_corner_sums(ek, colors, tc, k, s0, s1, s2, t0, t1, t2)
+                    _scatter_plane(
+                        grad_colors, tc, a, b, k, d0, d1, d2, q0, q1, q2, s0, s1, s2, t0, t1, t2
+                    )
+                elif has_texture:
+                    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
+                    ea = _add_uv_sums(ea, uvs, c0, s0, s1, t0, t1)
+                    eb = _add_uv_sums(eb, uvs, c1, s0, s1, t0, t1)
+                    ek = _add_uv_sums(ek, uvs, c2, s0, s1, t0, t1)
+                _scatter_plane(
+                    grad_normals, tn, a, b, k, d0, d1, d2, q0, q1, q2, sx, sy, sz, tx, ty, tz
+                )
+                _run_bary_backward(
+                    grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, wb, wk, ea, eb, ek
+                )
                 c = end
         grad_light[tl, 0] += glx
         grad_light[tl, 1] += gly
