@@ -67,89 +67,114 @@ its row work arrays have this many columns beyond the image."""
 
 
 @njit(cache=True, inline="always")
-def _setup_face(hv, faces, v, f, resolution, consts, g, coef, span, boxes):
-    """Set up face f of view v as row g of coef (·,12), span (·,12) float64 and boxes (·,4);
-    False when the face draws nothing (outside [near, far], degenerate, non-finite, no pixel
-    center in its box).
+def _ceil(x):
+    """⌈x⌉ as an int for finite |x| < 2⁶³ (numba's math.ceil is a libm call)."""
+    i = int(x)
+    return i + 1 if x > i else i
+
+
+@njit(cache=True, inline="always")
+def _floor(x):
+    """⌊x⌋ as an int for finite |x| < 2⁶³."""
+    i = int(x)
+    return i - 1 if x < i else i
+
+
+@njit(cache=True)
+def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
+    """Set up every face f of view v as row f of coef (F,12), span (F,12) float64, boxes (F,4)
+    and valid (F,), and bin the valid faces into bands: the CSR (offsets, members) of
+    :func:`_bin_bands`. A face is not valid when it draws nothing: outside [near, far],
+    degenerate, non-finite, culled or no pixel center in its box.
 
     coef: the oriented edge coefficients ``E_i = h_j × h_k`` (coefficient of x, of y,
     constant; edge i opposite corner i; image-centered pixel coordinates) and the
-    inverse-depth plane ``ΣE_i/|det|``. span: per edge, a lower and an upper bound line
-    (slope, intercept) of the covered columns of a row in pixel units, widened by a margin
-    that covers the rounding of the edge test (the test itself still decides). boxes: the
-    inclusive pixel box c0, r0, c1, r1.
+    inverse-depth plane ``ΣE_i/|det|``. span, set only for boxes at least 2·LANES columns
+    wide: per edge, a lower and an upper bound line (slope, intercept) of the covered columns
+    of a row in pixel units, widened by a margin that covers the rounding of the edge test
+    (the test itself still decides). boxes: the inclusive pixel box c0, r0, c1, r1.
+
+    The face loop is one function body, not an inlined helper per face: numba counts
+    references of arrays passed into inlined code with early returns, two atomic operations
+    per array and face.
     """
     h, w = resolution[0], resolution[1]
     dt = hv.dtype.type
-    near, far = consts[0], consts[1]
+    near, far, cull = consts[0], consts[1], consts[4] != 0
     half_w, half_h = dt(w / 2.0), dt(h / 2.0)
     half, limit = dt(0.5), dt(max(w, h) + 1)
-    k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-    x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
-    y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
-    w0, w1, w2 = hv[v, k0, 2], hv[v, k1, 2], hv[v, k2, 2]
-    w_min = min(min(w0, w1), w2)
-    w_max = max(max(w0, w1), w2)
-    if not (w_max >= near and w_min <= far):
-        return False
-    if w_min > 0:
-        px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
-        py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
-        lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
-        lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
-        if math.isnan(px0) or math.isnan(px1) or math.isnan(px2):
-            lo_x, hi_x = dt(0.0), limit
-        if math.isnan(py0) or math.isnan(py1) or math.isnan(py2):
-            lo_y, hi_y = dt(0.0), limit
-    else:  # straddles the eye plane: the whole screen, clipped per pixel
-        lo_x = lo_y = dt(0.0)
-        hi_x = hi_y = limit
-    lo_x, hi_x = min(max(lo_x, dt(-1.0)), limit), min(max(hi_x, dt(-1.0)), limit)
-    lo_y, hi_y = min(max(lo_y, dt(-1.0)), limit), min(max(hi_y, dt(-1.0)), limit)
-    # pixel (r, c) has its center at (c + ½, r + ½)
-    c0 = max(int(math.ceil(lo_x - half)), 0)
-    r0 = max(int(math.ceil(lo_y - half)), 0)
-    c1 = min(int(math.floor(hi_x - half)), w - 1)
-    r1 = min(int(math.floor(hi_y - half)), h - 1)
-    if c1 < c0 or r1 < r0:
-        return False
-    cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
-    cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
-    e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
-    e3, e4, e5 = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
-    e6, e7, e8 = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
-    det = cx0 * e0 + cy0 * e1 + w0 * e2
-    finite = math.isfinite(e0) and math.isfinite(e1) and math.isfinite(e2) and math.isfinite(e3)
-    finite = finite and math.isfinite(e4) and math.isfinite(e5) and math.isfinite(e6)
-    finite = finite and math.isfinite(e7) and math.isfinite(e8)
-    if det == 0 or not finite:
-        return False
-    if consts[4] != 0 and w_min > 0 and det > 0:
-        return False  # culled: seen from behind (clockwise in the image)
-    if det < 0:
-        e0, e1, e2, e3, e4, e5, e6, e7, e8 = -e0, -e1, -e2, -e3, -e4, -e5, -e6, -e7, -e8
-    adet = abs(det)
-    e = coef[g]
-    e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8] = e0, e1, e2, e3, e4, e5, e6, e7, e8
-    e[9], e[10], e[11] = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet, (e2 + e5 + e8) / adet
-    # D_i(x) = (E_i1·y + E_i2) + E_i0·x ≥ 0 bounds x on one side: x ≥ or ≤ −(E_i1·y + E_i2)/E_i0;
     # the margin exceeds the rounding error of evaluating D_i in hv's dtype, in pixels
     eps = 8.0 * np.finfo(hv.dtype).eps
     x_max, y_max = w / 2.0 + 1.0, h / 2.0 + 1.0
-    sp = span[g]
-    for i in range(3):
-        ex, ey, ez = float(e[3 * i]), float(e[3 * i + 1]), float(e[3 * i + 2])
-        sp[i], sp[3 + i], sp[6 + i], sp[9 + i] = 0.0, -np.inf, 0.0, np.inf
-        if ex != 0.0:
-            margin = eps * (abs(ey) * y_max + abs(ez) + abs(ex) * x_max) / abs(ex) + 1e-3
-            slope, at0 = -ey / ex, -ez / ex + w / 2.0 - 0.5  # in columns
-            if ex > 0:
-                sp[i], sp[3 + i] = slope, at0 - margin
-            else:
-                sp[6 + i], sp[9 + i] = slope, at0 + margin
-    box = boxes[g]
-    box[0], box[1], box[2], box[3] = c0, r0, c1, r1
-    return True
+    n_faces = faces.shape[0]
+    for f in range(n_faces):
+        valid[f] = False
+        k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
+        y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
+        w0, w1, w2 = hv[v, k0, 2], hv[v, k1, 2], hv[v, k2, 2]
+        w_min = min(min(w0, w1), w2)
+        w_max = max(max(w0, w1), w2)
+        if not (w_max >= near and w_min <= far):
+            continue
+        if w_min > 0:
+            px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
+            py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
+            lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
+            lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
+            if math.isnan(px0) or math.isnan(px1) or math.isnan(px2):
+                lo_x, hi_x = dt(0.0), limit
+            if math.isnan(py0) or math.isnan(py1) or math.isnan(py2):
+                lo_y, hi_y = dt(0.0), limit
+        else:  # straddles the eye plane: the whole screen, clipped per pixel
+            lo_x = lo_y = dt(0.0)
+            hi_x = hi_y = limit
+        lo_x, hi_x = min(max(lo_x, dt(-1.0)), limit), min(max(hi_x, dt(-1.0)), limit)
+        lo_y, hi_y = min(max(lo_y, dt(-1.0)), limit), min(max(hi_y, dt(-1.0)), limit)
+        # pixel (r, c) has its center at (c + ½, r + ½)
+        c0 = max(_ceil(lo_x - half), 0)
+        r0 = max(_ceil(lo_y - half), 0)
+        c1 = min(_floor(hi_x - half), w - 1)
+        r1 = min(_floor(hi_y - half), h - 1)
+        if c1 < c0 or r1 < r0:
+            continue
+        cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
+        cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
+        e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
+        e3, e4, e5 = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
+        e6, e7, e8 = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
+        det = cx0 * e0 + cy0 * e1 + w0 * e2
+        # e − e is 0 for finite e and NaN for ±inf and NaN: one test for all nine
+        zero = (e0 - e0) + (e1 - e1) + (e2 - e2) + (e3 - e3) + (e4 - e4) + (e5 - e5)
+        if det == 0 or not (zero + (e6 - e6) + (e7 - e7) + (e8 - e8) == 0):
+            continue
+        if cull and w_min > 0 and det > 0:
+            continue  # seen from behind (clockwise in the image)
+        if det < 0:
+            e0, e1, e2, e3, e4, e5, e6, e7, e8 = -e0, -e1, -e2, -e3, -e4, -e5, -e6, -e7, -e8
+        adet = abs(det)
+        coef[f, 0], coef[f, 1], coef[f, 2], coef[f, 3], coef[f, 4] = e0, e1, e2, e3, e4
+        coef[f, 5], coef[f, 6], coef[f, 7], coef[f, 8] = e5, e6, e7, e8
+        coef[f, 9], coef[f, 10] = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet
+        coef[f, 11] = (e2 + e5 + e8) / adet
+        boxes[f, 0], boxes[f, 1], boxes[f, 2], boxes[f, 3] = c0, r0, c1, r1
+        valid[f] = True
+        if c1 - c0 < 2 * LANES:
+            continue  # narrow: _raster_band tests its whole box rows
+        # D_i(x) = (E_i1·y + E_i2) + E_i0·x ≥ 0 bounds x on one side: x ≥ or ≤
+        # −(E_i1·y + E_i2)/E_i0
+        for i in range(3):
+            ex, ey, ez = float(coef[f, 3 * i]), float(coef[f, 3 * i + 1]), float(coef[f, 3 * i + 2])
+            span[f, i], span[f, 3 + i], span[f, 6 + i], span[f, 9 + i] = 0.0, -np.inf, 0.0, np.inf
+            if ex != 0.0:
+                margin = eps * (abs(ey) * y_max + abs(ez) + abs(ex) * x_max) / abs(ex) + 1e-3
+                slope, at0 = -ey / ex, -ez / ex + w / 2.0 - 0.5  # in columns
+                if ex > 0:
+                    span[f, i], span[f, 3 + i] = slope, at0 - margin
+                else:
+                    span[f, 6 + i], span[f, 9 + i] = slope, at0 + margin
+    n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
+    return _bin_bands(boxes, valid, 0, n_faces, n_bands)
 
 
 @njit(cache=True)
@@ -225,9 +250,9 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
                     span[g, 8] * yd + span[g, 11],
                 )
                 if lo > cs:  # also false for NaN: the box stays
-                    cs = int(math.ceil(lo)) if lo < c1 + 1 else c1 + 1
+                    cs = _ceil(lo) if lo < c1 + 1 else c1 + 1
                 if hi < ce:
-                    ce = int(math.floor(hi)) if hi > c0 - 1 else c0 - 1
+                    ce = _floor(hi) if hi > c0 - 1 else c0 - 1
             # unsigned indices: numba's negative-index wraparound would keep the chunk scalar
             i = np.uint64(r - row_lo)
             stop = np.uint64(ce + 1)
@@ -248,7 +273,7 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
 @njit(cache=True)
 def _zbuffer_workspace(hv, n_faces, w):
     """Work arrays of the z-buffer for F faces and W columns: coef (F,12), span (F,12), boxes
-    (F,4), valid (F,) (see :func:`_setup_face`), the column centers (W + LANES,) and the band's
+    (F,4), valid (F,) (see :func:`_setup_view`), the column centers (W + LANES,) and the band's
     inverse depths and face ids (ROWS_PER_BAND, W + LANES)."""
     return (
         np.empty((n_faces, 12), hv.dtype),
@@ -259,17 +284,6 @@ def _zbuffer_workspace(hv, n_faces, w):
         np.empty((ROWS_PER_BAND, w + LANES), np.float32),
         np.empty((ROWS_PER_BAND, w + LANES), np.int32),
     )
-
-
-@njit(cache=True)
-def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
-    """Set up every face of view v (:func:`_setup_face`) and bin them into bands: the CSR
-    (offsets, members) of :func:`_bin_bands`."""
-    n_faces = faces.shape[0]
-    for f in range(n_faces):
-        valid[f] = _setup_face(hv, faces, v, f, resolution, consts, f, coef, span, boxes)
-    n_bands = (resolution[0] + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    return _bin_bands(boxes, valid, 0, n_faces, n_bands)
 
 
 @njit(cache=True)
