@@ -45,6 +45,15 @@ def _scenes():
 
 @pytest.mark.parametrize("max_block", [16, 5])
 def test_numba_face_ids_equal_the_torch_path_bit_for_bit(max_block):
+    from textmesh4d.render import render
+
+    # the one-pass render and its backward first: the z-buffer kernels they share must keep
+    # their own floating-point flags (numba builds callees with the caller's fastmath)
+    for dtype in (torch.float32, torch.float64):
+        v, f = icosphere(2, 0.7)
+        verts = v.to(dtype).requires_grad_(True)
+        cams = Cameras.orbit(torch.tensor([10.0]), torch.tensor([30.0]), 2.4, 45.0, (16, 16))
+        render(verts, f, cams.to(dtype=dtype), shading="lambert").rgb.sum().backward()
     for name, pos, faces, cams in _scenes():
         res = cams.resolution
         kw = {"near": cams.near, "far": cams.far, "max_block": max_block}

@@ -630,48 +630,6 @@ def _face_orientation(proj, cw, v, faces, orient, front):
 
 
 @njit(cache=True)
-def _walk_to_silhouette(v, p_in, p_out, face_id, proj, faces, topology, orient, front, max_walk):
-    """(face, edge) where the segment between the centers of pixels p_in and p_out (flat
-    indices into view v's image face_id (H,W)) leaves the surface, following it from p_in's
-    face across shared edges; (−1, −1) when it ends on the surface or reaches p_out's face
-    first. orient, front (F,): of view v (:func:`_face_orientation`)."""
-    w = face_id.shape[1]
-    r_in, c_in = p_in // w, p_in % w
-    r_out, c_out = p_out // w, p_out % w
-    f_out = face_id[r_out, c_out]
-    cur = face_id[r_in, c_in]
-    if cur < 0 or not front[cur]:
-        return -1, -1
-    dt = proj.dtype.type
-    ax, ay = dt(c_in) + dt(0.5), dt(r_in) + dt(0.5)
-    bx, by = dt(c_out) + dt(0.5), dt(r_out) + dt(0.5)
-    for _ in range(max_walk):
-        s = orient[cur]
-        t_exit = np.inf
-        edge = 0
-        for i in range(3):
-            ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
-            vax, vay = proj[v, ka, 0], proj[v, ka, 1]
-            dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
-            e0 = s * (dx * (ay - vay) - dy * (ax - vax))
-            e1 = s * (dx * (by - vay) - dy * (bx - vax))
-            t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
-            if math.isnan(t_x):
-                return -1, -1
-            if t_x < t_exit:
-                t_exit, edge = t_x, i
-        if not t_exit <= 1.0:
-            return -1, -1  # the segment ends on this face
-        nb = topology[cur, edge]
-        if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
-            return cur, edge
-        if nb == f_out:
-            return -1, -1
-        cur = nb
-    return -1, -1
-
-
-@njit(cache=True)
 def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n):
     """Append the blended silhouette pairs of view v to pairs (cap,4) int64 from row n, growing
     it when full; returns (pairs, new n). Rows: (p_in, p_out, a, b), flat pixel indices
@@ -680,11 +638,16 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
 
     face_id (H,W) (−1 empty), depth (H,W) (view depth, inf where empty) of the view. Same
     rules as the PyTorch ``antialias``: pairs of horizontally or vertically adjacent pixels
-    showing faces that are not alike neighbors; the walk of :func:`_walk_to_silhouette`;
-    horizontal pairs keep steep edges, vertical pairs flat ones.
+    showing faces that are not alike neighbors, whose segment between the pixel centers
+    leaves the surface of the nearer pixel's face (followed across shared edges of alike
+    faces, at most max_walk) before it reaches the farther pixel's face; horizontal pairs keep
+    steep edges, vertical pairs flat ones. orient, front (F,): of view v
+    (:func:`_face_orientation`).
     """
     h, w = face_id.shape
     n_verts = proj.shape[1]
+    dt = proj.dtype.type
+    half = dt(0.5)
     for axis in range(2):
         for r in range(h - axis):
             for c in range(w - 1 + axis):
@@ -697,9 +660,44 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
                     p_in, p_out = p_a, p_b
                 else:
                     p_in, p_out = p_b, p_a
-                face, edge = _walk_to_silhouette(
-                    v, p_in, p_out, face_id, proj, faces, topology, orient, front, max_walk
-                )
+                # the walk: from p_in's face across shared edges along the segment between
+                # the two centers; (face, edge) where it leaves the surface, or none when it
+                # ends on the surface or reaches p_out's face first (in this body, not a
+                # helper: a call costs reference counting of its array arguments)
+                r_in, c_in = p_in // w, p_in % w
+                r_out, c_out = p_out // w, p_out % w
+                f_out = face_id[r_out, c_out]
+                cur = face_id[r_in, c_in]
+                face = edge = -1
+                if cur < 0 or not front[cur]:
+                    continue
+                ax, ay = dt(c_in) + half, dt(r_in) + half
+                bx, by = dt(c_out) + half, dt(r_out) + half
+                for _ in range(max_walk):
+                    s = orient[cur]
+                    t_exit = np.inf
+                    leave = 0
+                    for i in range(3):
+                        ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
+                        vax, vay = proj[v, ka, 0], proj[v, ka, 1]
+                        dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
+                        e0 = s * (dx * (ay - vay) - dy * (ax - vax))
+                        e1 = s * (dx * (by - vay) - dy * (bx - vax))
+                        t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
+                        if math.isnan(t_x):
+                            t_exit = np.nan
+                            break
+                        if t_x < t_exit:
+                            t_exit, leave = t_x, i
+                    if not t_exit <= 1.0:
+                        break  # the segment ends on this face (or NaN)
+                    nb = topology[cur, leave]
+                    if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
+                        face, edge = cur, leave
+                        break
+                    if nb == f_out:
+                        break
+                    cur = nb
                 if face < 0:
                     continue
                 ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
@@ -738,7 +736,7 @@ def silhouette_pairs(face_id, depth, proj, cw, faces, topology, max_walk):
     return pairs[:n].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _crossing(proj, pairs, k, w, hw):
     """For pair k: t, its unclamped value, e_in, e_out and the segment/edge geometry."""
     dt = proj.dtype.type
@@ -1445,7 +1443,11 @@ class VertexNormals(torch.autograd.Function):
 # The one-pass render of the facade (RenderPass). It lives in this file with the helpers it
 # inlines: numba's cache of a function is invalidated only by changes to its own file. Its
 # kernels use IEEE division (error_model="numpy") instead of a zero check per division:
-# degenerate faces never reach the per-pixel code (the face set-up drops them).
+# degenerate faces never reach the per-pixel code (the face set-up drops them). The backward
+# kernel may also fuse multiply-adds (fastmath "contract"). numba compiles the njit functions
+# a kernel calls with the kernel's fastmath flags and keeps that build as theirs, so the
+# backward calls only inlined helpers: a z-buffer or antialias kernel built that way would
+# round differently from the PyTorch path.
 #
 # The facade's whole render pass on CPU as two compiled kernels (numba): :class:`RenderPass`.
 #
@@ -1472,7 +1474,7 @@ class VertexNormals(torch.autograd.Function):
 # order), which the tests check against the PyTorch reference.
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _texture_views(texels, levels):
     """Number of texture views in texels (R,3) with levels (L,3) (1 when there is no texture)."""
     total = 0
@@ -1481,7 +1483,7 @@ def _texture_views(texels, levels):
     return max(texels.shape[0] // max(total, 1), 1)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _project(hv):
     """(proj (B,V,2), cw (B,V)): vertices in pixels (X/w, Y/w; X, Y where w ≤ 0) and clip w."""
     n_views, n_verts = hv.shape[0], hv.shape[1]
@@ -1770,7 +1772,7 @@ def _run_bary_backward(grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, 
     grad_hv[v, k, 2] += -(pc * gx2 + hx2) - pr * gy2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
     pair_colors, uvs, uv_faces, texels, levels, tex_size, grad_rgb, grad_alpha, grad_hv,
