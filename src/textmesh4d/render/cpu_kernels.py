@@ -1553,6 +1553,73 @@ def _run_pixel(t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez):
     return inv, e0 * inv, e1 * inv, e2 * inv, x, y, z, nx, ny, nz, m, length, sgn
 
 
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _shade_band(
+    v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels, levels,
+    tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez, mode, gray, ambient,
+    face_id, depth, rgb, alpha,
+):  # fmt: skip
+    """Shade the band of rows from row_lo of view v from its z-buffer fid (ROWS_PER_BAND,
+    ≥ W) into face_id (B,H,W), depth (H,W) (view depth, inf where empty), rgb (B·H·W,3) and
+    alpha (B·H·W,) (tables as :func:`_render_forward`; tn, tc, tp, t_view their rows of view
+    v; the light (lx, ly, lz) and eye (ex, ey, ez) of view v).
+
+    Its own kernel so that it may fuse multiply-adds (fastmath "contract") while the z-buffer
+    keeps the PyTorch path's rounding: it calls only inlined helpers (see the note above
+    :func:`_texture_views`).
+    """
+    h, w = face_id.shape[1], face_id.shape[2]
+    dt = hv.dtype.type
+    zero = dt(0.0)
+    has_colors = colors.shape[0] > 0
+    has_texture = uv_faces.shape[0] > 0
+    for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
+        c = 0
+        while c < w:
+            f = fid[r - row_lo, c]
+            if f < 0:
+                p = (v * h + r) * w + c
+                face_id[v, r, c], depth[r, c] = -1, np.inf
+                rgb[p, 0], rgb[p, 1] = background[v, r, c, 0], background[v, r, c, 1]
+                rgb[p, 2], alpha[p] = background[v, r, c, 2], 0.0
+                c += 1
+                continue
+            # a run of pixels showing face f: attributes are linear along it in the
+            # barycentric numerators, set up once per run
+            end = c + 1
+            while end < w and fid[r - row_lo, end] == f:
+                end += 1
+            a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = _run_start(
+                hv, faces, f, v, r, c
+            )
+            pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
+            pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
+            pa = (zero, zero, zero, zero, zero, zero)
+            if has_colors:
+                pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
+            for cc in range(c, end):
+                t = dt(cc - c)
+                inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
+                    t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                )
+                face_id[v, r, cc] = f
+                depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
+                ar = ag = ab = gray
+                if has_colors:
+                    ar = (pa[0] + t * pa[1]) * inv
+                    ag = (pa[2] + t * pa[3]) * inv
+                    ab = (pa[4] + t * pa[5]) * inv
+                elif has_texture:
+                    ar, ag, ab, _, _, _, _ = _texture_albedo_at(
+                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b,
+                        k, x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
+                    )  # fmt: skip
+                cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
+                p = (v * h + r) * w + cc
+                rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
+            c = end
+
+
 @njit(cache=True, error_model="numpy")
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
@@ -1585,9 +1652,7 @@ def _render_forward(
     pairs = np.empty((1024, 4), np.int64)
     n_pairs = 0
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
-    half, zero = dt(0.5), dt(0.0)
-    has_colors = colors.shape[0] > 0
-    has_texture = uv_faces.shape[0] > 0
+    half = dt(0.5)
     n_tex_views = _texture_views(texels, levels)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
@@ -1599,53 +1664,11 @@ def _render_forward(
         for band in range(n_bands):
             _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
-            for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
-                c = 0
-                while c < w:
-                    f = fid[r - row_lo, c]
-                    if f < 0:
-                        p = (v * h + r) * w + c
-                        face_id[v, r, c], depth[r, c] = -1, np.inf
-                        rgb[p, 0], rgb[p, 1] = background[v, r, c, 0], background[v, r, c, 1]
-                        rgb[p, 2], alpha[p] = background[v, r, c, 2], 0.0
-                        c += 1
-                        continue
-                    # a run of pixels showing face f: attributes are linear along it in the
-                    # barycentric numerators, set up once per run
-                    end = c + 1
-                    while end < w and fid[r - row_lo, end] == f:
-                        end += 1
-                    a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
-                        _run_start(hv, faces, f, v, r, c)
-                    )
-                    pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
-                    pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
-                    pa = (zero, zero, zero, zero, zero, zero)
-                    if has_colors:
-                        pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
-                    for cc in range(c, end):
-                        t = dt(cc - c)
-                        inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
-                            t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                        )
-                        face_id[v, r, cc] = f
-                        depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
-                        ar = ag = ab = gray
-                        if has_colors:
-                            ar = (pa[0] + t * pa[1]) * inv
-                            ag = (pa[2] + t * pa[3]) * inv
-                            ab = (pa[4] + t * pa[5]) * inv
-                        elif has_texture:
-                            ar, ag, ab, _, _, _, _ = _texture_albedo_at(
-                                hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b,
-                                k, x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
-                            )  # fmt: skip
-                        cr, cg, cb = _shade_color(
-                            mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab
-                        )
-                        p = (v * h + r) * w + cc
-                        rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
-                    c = end
+            _shade_band(
+                v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels,
+                levels, tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez, mode,
+                gray, ambient, face_id, depth, rgb, alpha,
+            )  # fmt: skip
         if not antialias:
             continue
         _face_orientation(proj, cw, v, faces, orient, front)
