@@ -32,9 +32,11 @@ order, so both give the same face ids bit for bit:
 - the inverse view depth is the plane ``ΣE_i/|det|`` = P evaluated at the pixel center as
   ``(P_0·x + P_1·y) + P_2``, then tested against [1/far, 1/near]; the nearest face wins,
   compared in float32, ties to the lower face index;
-- each row of a face's box is first narrowed to the columns its three edge lines allow,
-  widened by a margin above the rounding error of the edge test, which then decides per
-  pixel (each test is monotone along the row, so no covered pixel is skipped);
+- a row of a face's box is tested :data:`LANES` columns at a time, branch-free (vector
+  instructions); rows of boxes wider than two chunks are first narrowed to the columns the
+  three edge lines allow, widened by a margin above the rounding error of the edge test,
+  which then decides per pixel (each test is monotone along the row, so no covered pixel is
+  skipped);
 - faces that straddle the eye plane get the whole screen as their box (pixels are still
   tested exactly), faces entirely nearer than ``near`` or farther than ``far``, degenerate
   faces (zero determinant) and faces with non-finite coefficients are dropped; with culling
@@ -2035,6 +2037,8 @@ class RenderPass(torch.autograd.Function):
         )
         ctx.shade, ctx.resolution = shade, res
         ctx.mark_non_differentiable(face_id)
+        # unused outputs (alpha, face_id) get no zero-filled gradient images
+        ctx.set_materialize_grads(False)
         return rgb.reshape(b, h, w, 3), alpha.reshape(b, h, w, 1), face_id
 
     @staticmethod
