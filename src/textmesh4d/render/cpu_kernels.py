@@ -67,6 +67,10 @@ LANES = 16
 """Columns the z-buffer tests at once, branch-free (two AVX2 or one AVX-512 vector of float32);
 its row work arrays have this many columns beyond the image."""
 
+SHADE_LANES = 8
+"""Pixels of a run the shading and its backward compute at once, branch-free (runs are a few
+pixels long: wider chunks waste more lanes than they save)."""
+
 
 @njit(cache=True, inline="always")
 def _ceil(x):
@@ -1573,8 +1577,9 @@ def _shade_band(
     h, w = face_id.shape[1], face_id.shape[2]
     dt = hv.dtype.type
     zero = dt(0.0)
+    buf = np.empty((4, SHADE_LANES), hv.dtype)  # depth and color of a chunk of a run
     has_colors = colors.shape[0] > 0
-    has_texture = uv_faces.shape[0] > 0
+    textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
         c = 0
         while c < w:
@@ -1599,26 +1604,45 @@ def _shade_band(
             pa = (zero, zero, zero, zero, zero, zero)
             if has_colors:
                 pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
-            for cc in range(c, end):
-                t = dt(cc - c)
-                inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
-                    t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                )
-                face_id[v, r, cc] = f
-                depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
-                ar = ag = ab = gray
-                if has_colors:
-                    ar = (pa[0] + t * pa[1]) * inv
-                    ag = (pa[2] + t * pa[3]) * inv
-                    ab = (pa[4] + t * pa[5]) * inv
-                elif has_texture:
+            if textured:  # texture lookups (gathers, wrapping) stay one pixel at a time
+                for cc in range(c, end):
+                    t = dt(cc - c)
+                    inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
+                        t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                    )
+                    face_id[v, r, cc] = f
+                    depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
                     ar, ag, ab, _, _, _, _ = _texture_albedo_at(
-                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b,
-                        k, x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
+                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
+                        x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
                     )  # fmt: skip
-                cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
-                p = (v * h + r) * w + cc
-                rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
+                    cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
+                    p = (v * h + r) * w + cc
+                    rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
+                c = end
+                continue
+            # SHADE_LANES pixels at a time, branch-free (vector instructions), into buf;
+            # then the run's pixels are copied out
+            for start in range(c, end, SHADE_LANES):
+                t0 = dt(start - c)
+                for j in range(np.uint64(SHADE_LANES)):
+                    t = t0 + dt(j)
+                    inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
+                        t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                    )
+                    ar = ag = ab = gray
+                    if has_colors:
+                        ar = (pa[0] + t * pa[1]) * inv
+                        ag = (pa[2] + t * pa[3]) * inv
+                        ab = (pa[4] + t * pa[5]) * inv
+                    cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
+                    buf[0, j], buf[1, j] = b0 * wa + b1 * wb + b2 * wk, cr
+                    buf[2, j], buf[3, j] = cg, cb
+                for j in range(min(SHADE_LANES, end - start)):
+                    cc = start + j
+                    p = (v * h + r) * w + cc
+                    face_id[v, r, cc], depth[r, cc] = f, buf[0, j]
+                    rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = buf[1, j], buf[2, j], buf[3, j], 1.0
             c = end
 
 
