@@ -68,8 +68,12 @@ LANES = 16
 its row work arrays have this many columns beyond the image."""
 
 SHADE_LANES = 8
-"""Pixels of a run the shading and its backward compute at once, branch-free (runs are a few
-pixels long: wider chunks waste more lanes than they save)."""
+"""Pixels of a run the shading computes at once, branch-free (runs are a few pixels long:
+wider chunks waste more lanes than they save)."""
+
+GRAD_LANES = 4
+"""Pixels of a run the render's backward computes at once, branch-free: fewer than the
+shading's, as each chunk also ends in 17 sums across its lanes."""
 
 
 @njit(cache=True, inline="always")
@@ -1754,6 +1758,29 @@ def _pixel_gradient(grad_rgb, corr, corr_pixel, order, next_corr, p):
 
 
 @njit(cache=True, inline="always")
+def _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean):
+    """acc (14,) plus one pixel's share at step t of a run (none unless ok, whatever its values):
+    (Σ g/s_t, Σ t·g/s_t) for the normal's gradient g (3 each), then for the albedo's or uv's
+    gradient (3 each), then for the mean (1 each), with 1/s_t = inv. Scalars only."""
+    zero = type(t)(0.0)
+    w = inv if ok else zero
+    gx = gx * w if ok else zero
+    gy = gy * w if ok else zero
+    gz = gz * w if ok else zero
+    ga0 = ga0 * w if ok else zero
+    ga1 = ga1 * w if ok else zero
+    ga2 = ga2 * w if ok else zero
+    mean = mean * w if ok else zero
+    return (
+        acc[0] + gx, acc[1] + gy, acc[2] + gz,
+        acc[3] + t * gx, acc[4] + t * gy, acc[5] + t * gz,
+        acc[6] + ga0, acc[7] + ga1, acc[8] + ga2,
+        acc[9] + t * ga0, acc[10] + t * ga1, acc[11] + t * ga2,
+        acc[12] + mean, acc[13] + t * mean,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
 def _corner_sums(table, t, row, sx, sy, sz, tx, ty, tz, sm, tm):
     """(E, F) of a run's corner through the normals table (B|1,V,3) row t: its value ·
     (sx, sy, sz) − sm and · (tx, ty, tz) − tm."""
@@ -1821,7 +1848,7 @@ def _run_bary_backward(grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, 
     grad_hv[v, k, 2] += -(pc * gx2 + hx2) - pr * gy2
 
 
-@njit(cache=True, error_model="numpy", fastmath={"contract"})
+@njit(cache=True, error_model="numpy", fastmath={"contract", "reassoc"})
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
     pair_colors, uvs, uv_faces, texels, levels, tex_size, grad_rgb, grad_alpha, grad_hv,
@@ -1841,6 +1868,8 @@ def _render_backward(
     want_alpha = grad_alpha.shape[0] > 0
     has_colors = colors.shape[0] > 0
     has_texture = uv_faces.shape[0] > 0
+    textured = has_texture and not has_colors  # the albedo: colors, texture, gray
+    gbuf = np.empty((3, GRAD_LANES), hv.dtype)  # the image gradients of a chunk of a run
     n_tex_views = _texture_views(texels, levels)
     proj, _ = _project(hv)
     flat_proj = proj.reshape((-1, 2))
@@ -1911,73 +1940,89 @@ def _render_backward(
                 pa = (zero, zero, zero, zero, zero, zero)
                 if has_colors:
                     pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
-                sx = sy = sz = tx = ty = tz = zero  # the normal's
-                s0 = s1 = s2 = t0 = t1 = t2 = zero  # the albedo's (vertex colors) or uv's
-                sm = tm = zero
-                for cc in range(c, end):
-                    p = (v * h + r) * w + cc
-                    g0, g1, g2, next_corr = _pixel_gradient(
-                        grad_rgb, corr, corr_pixel, order, next_corr, p
-                    )
-                    # the forward's values again (written out here rather than in a helper:
-                    # arrays in an inlined helper with branches cost reference counting)
-                    t = dt(cc - c)
-                    inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
-                        t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                    )
-                    ar = ag = ab = gray
-                    tu = tw = frac = zero
-                    lo = 0
-                    if has_colors:
-                        ar = (pa[0] + t * pa[1]) * inv
-                        ag = (pa[2] + t * pa[3]) * inv
-                        ab = (pa[4] + t * pa[5]) * inv
-                    elif has_texture:
+                # sums over the run: of the normal's gradient / s_t and t·it (6), of the albedo's
+                # (vertex colors) or uv's (6), of the mean m / s_t and t·it (2)
+                acc = (
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                    zero,
+                )
+                if textured:  # texture lookups and scatters stay one pixel at a time
+                    for cc in range(c, end):
+                        p = (v * h + r) * w + cc
+                        g0, g1, g2, next_corr = _pixel_gradient(
+                            grad_rgb, corr, corr_pixel, order, next_corr, p
+                        )
+                        # the forward's values again (written out here rather than in a
+                        # helper: arrays in an inlined helper with branches cost reference
+                        # counting)
+                        t = dt(cc - c)
+                        inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
+                            t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                        )
                         ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
                             hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
                             x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
                         )  # fmt: skip
-                    gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
-                        mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
-                        g0, g1, g2, zero, zero, zero,
-                    )  # fmt: skip
-                    # the light's gradient sums over the whole view
-                    glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
-                    mean = gx * x + gy * y + gz * z
-                    if has_colors:
-                        mean += ga0 * ar + ga1 * ag + ga2 * ab
-                    elif has_texture:
-                        ga0, ga1 = _texture_backward_at(
+                        gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
+                            mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag,
+                            ab, g0, g1, g2, zero, zero, zero,
+                        )  # fmt: skip
+                        gu, gv = _texture_backward_at(
                             texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
                         )
-                        ga2 = zero
-                        mean += ga0 * tu + ga1 * tw
-                    gx, gy, gz, ga0, ga1, ga2, mean = (
-                        gx * inv,
-                        gy * inv,
-                        gz * inv,
-                        ga0 * inv,
-                        ga1 * inv,
-                        ga2 * inv,
-                        mean * inv,
-                    )
-                    sx, sy, sz, tx, ty, tz = (
-                        sx + gx,
-                        sy + gy,
-                        sz + gz,
-                        tx + t * gx,
-                        ty + t * gy,
-                        tz + t * gz,
-                    )
-                    s0, s1, s2, t0, t1, t2 = (
-                        s0 + ga0,
-                        s1 + ga1,
-                        s2 + ga2,
-                        t0 + t * ga0,
-                        t1 + t * ga1,
-                        t2 + t * ga2,
-                    )
-                    sm, tm = sm + mean, tm + t * mean
+                        glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
+                        mean = gx * x + gy * y + gz * z + gu * tu + gv * tw
+                        acc = _run_sums(acc, True, t, inv, gx, gy, gz, gu, gv, zero, mean)
+                else:
+                    # GRAD_LANES pixels at a time, branch-free (vector instructions): their
+                    # image gradients first, in pixel order (the silhouette corrections are
+                    # merged one by one), zero past the run
+                    for start in range(c, end, GRAD_LANES):
+                        n = min(GRAD_LANES, end - start)
+                        for j in range(GRAD_LANES):
+                            g0 = g1 = g2 = zero
+                            if j < n:
+                                g0, g1, g2, next_corr = _pixel_gradient(
+                                    grad_rgb, corr, corr_pixel, order, next_corr,
+                                    (v * h + r) * w + start + j,
+                                )  # fmt: skip
+                            gbuf[0, j], gbuf[1, j], gbuf[2, j] = g0, g1, g2
+                        t_start, n_lanes = dt(start - c), np.uint64(n)
+                        for j in range(np.uint64(GRAD_LANES)):
+                            t = t_start + dt(j)
+                            inv, _, _, _, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
+                                t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
+                            )
+                            ar = ag = ab = gray
+                            if has_colors:
+                                ar = (pa[0] + t * pa[1]) * inv
+                                ag = (pa[2] + t * pa[3]) * inv
+                                ab = (pa[4] + t * pa[5]) * inv
+                            gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
+                                mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar,
+                                ag, ab, gbuf[0, j], gbuf[1, j], gbuf[2, j], zero, zero, zero,
+                            )  # fmt: skip
+                            mean = gx * x + gy * y + gz * z
+                            if has_colors:
+                                mean += ga0 * ar + ga1 * ag + ga2 * ab
+                            ok = j < n_lanes  # past the run: no share, whatever its values
+                            glx += g_d * nx if ok else zero
+                            gly += g_d * ny if ok else zero
+                            glz += g_d * nz if ok else zero
+                            acc = _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean)
+                sx, sy, sz, tx, ty, tz, s0, s1, s2, t0, t1, t2, sm, tm = acc
                 # e_i = (∂L/∂b_i − m)/s per pixel, summed (E) and t-weighted (F) over the run
                 ea = _corner_sums(normals, tn, a, sx, sy, sz, tx, ty, tz, sm, tm)
                 eb = _corner_sums(normals, tn, b, sx, sy, sz, tx, ty, tz, sm, tm)
@@ -1989,7 +2034,7 @@ def _render_backward(
                     _scatter_plane(
                         grad_colors, tc, a, b, k, d0, d1, d2, q0, q1, q2, s0, s1, s2, t0, t1, t2
                     )
-                elif has_texture:
+                elif textured:
                     c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
                     ea = _add_uv_sums(ea, uvs, c0, s0, s1, t0, t1)
                     eb = _add_uv_sums(eb, uvs, c1, s0, s1, t0, t1)
