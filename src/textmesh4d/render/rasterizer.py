@@ -124,8 +124,14 @@ class Fragments:
 def homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
     """(B,V,3) homogeneous pixel coordinates (X, Y, w): X/w is the column, Y/w the row."""
     h, w = resolution
-    x, y, cw = pos[..., 0], pos[..., 1], pos[..., 3]
-    return torch.stack([(x + cw) * (w / 2.0), (cw - y) * (h / 2.0), cw], -1)
+    # one (4,3) product: X = (x + w_c)·W/2, Y = (w_c − y)·H/2, w = w_c. Selecting and stacking
+    # the channels instead costs twice as much with its backward (a zero-filled (B,V,4)
+    # gradient per select)
+    m = pos.new_zeros((4, 3))
+    m[0, 0], m[3, 0] = w / 2.0, w / 2.0
+    m[1, 1], m[3, 1] = -h / 2.0, h / 2.0
+    m[3, 2] = 1.0
+    return pos @ m
 
 
 def _edge_values(hv: Tensor, pc: Tensor, pr: Tensor) -> Tensor:
