@@ -1563,6 +1563,15 @@ def _run_pixel(t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez):
     return inv, e0 * inv, e1 * inv, e2 * inv, x, y, z, nx, ny, nz, m, length, sgn
 
 
+@njit(cache=True, inline="always")
+def _run_albedo(has_colors, gray, pa, t, inv):
+    """The albedo at step t of a run: the vertex colors' planes pa (:func:`_plane3`) over
+    1/Σd = inv, or the constant gray. Scalars and tuples only."""
+    if has_colors:
+        return (pa[0] + t * pa[1]) * inv, (pa[2] + t * pa[3]) * inv, (pa[4] + t * pa[5]) * inv
+    return gray, gray, gray
+
+
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
 def _shade_band(
     v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels, levels,
@@ -1634,11 +1643,7 @@ def _shade_band(
                     inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
                         t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
                     )
-                    ar = ag = ab = gray
-                    if has_colors:
-                        ar = (pa[0] + t * pa[1]) * inv
-                        ag = (pa[2] + t * pa[3]) * inv
-                        ab = (pa[4] + t * pa[5]) * inv
+                    ar, ag, ab = _run_albedo(has_colors, gray, pa, t, inv)
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     buf[0, j], buf[1, j] = b0 * wa + b1 * wb + b2 * wk, cr
                     buf[2, j], buf[3, j] = cg, cb
@@ -1942,22 +1947,8 @@ def _render_backward(
                     pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
                 # sums over the run: of the normal's gradient / s_t and t·it (6), of the albedo's
                 # (vertex colors) or uv's (6), of the mean m / s_t and t·it (2)
-                acc = (
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                    zero,
-                )
+                seven = (zero, zero, zero, zero, zero, zero, zero)
+                acc = seven + seven
                 if textured:  # texture lookups and scatters stay one pixel at a time
                     for cc in range(c, end):
                         p = (v * h + r) * w + cc
@@ -2005,11 +1996,7 @@ def _render_backward(
                             inv, _, _, _, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
                                 t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
                             )
-                            ar = ag = ab = gray
-                            if has_colors:
-                                ar = (pa[0] + t * pa[1]) * inv
-                                ag = (pa[2] + t * pa[3]) * inv
-                                ab = (pa[4] + t * pa[5]) * inv
+                            ar, ag, ab = _run_albedo(has_colors, gray, pa, t, inv)
                             gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                                 mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar,
                                 ag, ab, gbuf[0, j], gbuf[1, j], gbuf[2, j], zero, zero, zero,
