@@ -1453,11 +1453,12 @@ class VertexNormals(torch.autograd.Function):
 # The one-pass render of the facade (RenderPass). It lives in this file with the helpers it
 # inlines: numba's cache of a function is invalidated only by changes to its own file. Its
 # kernels use IEEE division (error_model="numpy") instead of a zero check per division:
-# degenerate faces never reach the per-pixel code (the face set-up drops them). The backward
-# kernel may also fuse multiply-adds (fastmath "contract"). numba compiles the njit functions
-# a kernel calls with the kernel's fastmath flags and keeps that build as theirs, so the
-# backward calls only inlined helpers: a z-buffer or antialias kernel built that way would
-# round differently from the PyTorch path.
+# degenerate faces never reach the per-pixel code (the face set-up drops them). The shading
+# kernel (:func:`_shade_band`) and the backward kernel may also fuse multiply-adds (fastmath
+# "contract"; the backward also reassociates its sums). numba compiles the njit functions a
+# kernel calls with the kernel's fastmath flags and keeps that build as theirs, so those two
+# call only inlined helpers: a z-buffer or antialias kernel built that way would round
+# differently from the PyTorch path.
 #
 # The facade's whole render pass on CPU as two compiled kernels (numba): :class:`RenderPass`.
 #
@@ -1469,17 +1470,20 @@ class VertexNormals(torch.autograd.Function):
 #
 # 1. z-buffer of the band (:func:`.cpu_kernels._raster_band`, the same coverage and depth
 #    rules, so the same face ids bit for bit);
-# 2. per pixel of the band: barycentrics, interpolation and shading of the visible face
-#    (:func:`.cpu_kernels._bary_at`, :func:`.cpu_kernels._shade_color`), written straight into
-#    the (B,H,W,3) color and (B,H,W,1) alpha images, or the background where no face is;
+# 2. the band's shading (:func:`_shade_band`), run by run (the pixels of a row showing one
+#    face: :func:`_run_start`, :func:`_plane3`), :data:`SHADE_LANES` pixels at a time
+#    (:func:`_run_pixel`, :func:`_shade_color`), written straight into the (B,H,W,3) color and
+#    (B,H,W,1) alpha images, or the background where no face is;
 # 3. per view: the silhouette pairs (:func:`.cpu_kernels._view_pairs`) and the analytic
 #    blend across them, in place.
 #
 # What backward needs is the int32 face-id image, the blended pairs and the unblended colors
-# of their two pixels. The backward kernel recomputes each covered pixel's barycentrics and
-# shading from the face id and pushes the image gradient through shading and barycentrics
-# into the vertex tables in the same loop; the blend's gradient is routed the same way to the
-# pixels of each pair, and through the edge crossing to the projected silhouette vertices.
+# of their two pixels. The backward kernel walks the same runs, recomputes each covered
+# pixel's shading (:data:`GRAD_LANES` at a time) and pushes the image gradient through it;
+# the barycentrics' share of a run reaches its corners from a few sums over the run
+# (:func:`_run_sums`, :func:`_run_bary_backward`); the blend's gradient is routed the same way
+# to the pixels of each pair, and through the edge crossing to the projected silhouette
+# vertices.
 # Images and gradients equal the fragment path's (to rounding: sums are taken in another
 # order), which the tests check against the PyTorch reference.
 
