@@ -184,33 +184,31 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
                 else:
                     span[f, 6 + i], span[f, 9 + i] = slope, at0 + margin
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    return _bin_bands(boxes, valid, 0, n_faces, n_bands)
+    return _bin_bands(boxes, valid, n_faces, n_bands)
 
 
 @njit(cache=True)
-def _bin_bands(boxes, valid, base, n_faces, n_bands):
-    """(offsets (n_bands+1,), members) CSR lists of the valid faces (rows base … base+F−1 of
-    boxes) per band of :data:`ROWS_PER_BAND` rows, faces in index order."""
+def _bin_bands(boxes, valid, n_faces, n_bands):
+    """(offsets (n_bands+1,), members) CSR lists of the valid faces (valid (F,), boxes (F,4))
+    per band of :data:`ROWS_PER_BAND` rows, faces in index order."""
     counts = np.zeros(n_bands + 1, np.int64)
     for f in range(n_faces):
-        g = base + f
-        if valid[g]:
-            for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
+        if valid[f]:
+            for band in range(boxes[f, 1] // ROWS_PER_BAND, boxes[f, 3] // ROWS_PER_BAND + 1):
                 counts[band + 1] += 1
     offsets = np.cumsum(counts)
     members = np.empty(offsets[-1], np.int64)
     fill = offsets[:-1].copy()
     for f in range(n_faces):
-        g = base + f
-        if valid[g]:
-            for band in range(boxes[g, 1] // ROWS_PER_BAND, boxes[g, 3] // ROWS_PER_BAND + 1):
+        if valid[f]:
+            for band in range(boxes[f, 1] // ROWS_PER_BAND, boxes[f, 3] // ROWS_PER_BAND + 1):
                 members[fill[band]] = f
                 fill[band] += 1
     return offsets, members
 
 
 @njit(cache=True)
-def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xcol, best, fid):
+def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid):
     """Z-buffer of one band of rows: fid (ROWS_PER_BAND, W + LANES) int32 gets the visible face
     (−1 where none) in its first W columns, best the float32 inverse depth of it (work space).
 
@@ -229,20 +227,19 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
     fid[:, :] = -1
     for m in range(offsets[band], offsets[band + 1]):
         f = members[m]
-        g = base + f
-        c0, c1 = boxes[g, 0], boxes[g, 2]
+        c0, c1 = boxes[f, 0], boxes[f, 2]
         ex0, ey0, ez0, ex1, ey1, ez1 = (
-            coef[g, 0],
-            coef[g, 1],
-            coef[g, 2],
-            coef[g, 3],
-            coef[g, 4],
-            coef[g, 5],
+            coef[f, 0],
+            coef[f, 1],
+            coef[f, 2],
+            coef[f, 3],
+            coef[f, 4],
+            coef[f, 5],
         )
-        ex2, ey2, ez2 = coef[g, 6], coef[g, 7], coef[g, 8]
-        px, py, pz = coef[g, 9], coef[g, 10], coef[g, 11]
+        ex2, ey2, ez2 = coef[f, 6], coef[f, 7], coef[f, 8]
+        px, py, pz = coef[f, 9], coef[f, 10], coef[f, 11]
         face = np.int32(f)
-        for r in range(max(boxes[g, 1], row_lo), min(boxes[g, 3], row_hi) + 1):
+        for r in range(max(boxes[f, 1], row_lo), min(boxes[f, 3], row_hi) + 1):
             y = dt(r + 0.5 - h / 2.0)
             row0 = ey0 * y + ez0
             row1 = ey1 * y + ez1
@@ -252,12 +249,12 @@ def _raster_band(band, offsets, members, base, coef, span, boxes, h, consts, xco
             if c1 - c0 >= 2 * LANES:
                 yd = float(y)
                 lo = max(
-                    max(span[g, 0] * yd + span[g, 3], span[g, 1] * yd + span[g, 4]),
-                    span[g, 2] * yd + span[g, 5],
+                    max(span[f, 0] * yd + span[f, 3], span[f, 1] * yd + span[f, 4]),
+                    span[f, 2] * yd + span[f, 5],
                 )
                 hi = min(
-                    min(span[g, 6] * yd + span[g, 9], span[g, 7] * yd + span[g, 10]),
-                    span[g, 8] * yd + span[g, 11],
+                    min(span[f, 6] * yd + span[f, 9], span[f, 7] * yd + span[f, 10]),
+                    span[f, 8] * yd + span[f, 11],
                 )
                 if lo > cs:  # also false for NaN: the box stays
                     cs = _ceil(lo) if lo < c1 + 1 else c1 + 1
@@ -326,7 +323,7 @@ def zbuffer(hv, faces, resolution, consts):
     for v in range(n_views):
         offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
         for band in range(n_bands):
-            _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
+            _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
             for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
                 for c in range(w):
@@ -1552,6 +1549,18 @@ def _plane3(table, t, a, b, k, d0, d1, d2, q0, q1, q2):
 
 
 @njit(cache=True, inline="always")
+def _run_planes(normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2):
+    """The :func:`_plane3` planes of a run's normal, point (the facing test) and albedo, from
+    tables rows tn, tp, ta. Without branches (see the note above :func:`_lerp`): without
+    vertex colors the caller passes any (·,V,3) table as albedo, whose plane is unused."""
+    return (
+        _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2),
+        _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2),
+        _plane3(albedo, ta, a, b, k, d0, d1, d2, q0, q1, q2),
+    )
+
+
+@njit(cache=True, inline="always")
 def _run_pixel(t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez):
     """Step t of a run (:func:`_run_start`) with the normal and point planes pn, pp
     (:func:`_plane3`) and the eye (ex, ey, ez): (1/Σd, the barycentrics (3), the interpolated
@@ -1593,10 +1602,10 @@ def _shade_band(
     """
     h, w = face_id.shape[1], face_id.shape[2]
     dt = hv.dtype.type
-    zero = dt(0.0)
     buf = np.empty((4, SHADE_LANES), hv.dtype)  # depth and color of a chunk of a run
     has_colors = colors.shape[0] > 0
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
+    albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
     for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
         c = 0
         while c < w:
@@ -1616,11 +1625,9 @@ def _shade_band(
             a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = _run_start(
                 hv, faces, f, v, r, c
             )
-            pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
-            pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
-            pa = (zero, zero, zero, zero, zero, zero)
-            if has_colors:
-                pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
+            pn, pp, pa = _run_planes(
+                normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
+            )
             if textured:  # texture lookups (gathers, wrapping) stay one pixel at a time
                 for cc in range(c, end):
                     t = dt(cc - c)
@@ -1701,7 +1708,7 @@ def _render_forward(
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
         for band in range(n_bands):
-            _raster_band(band, offsets, members, 0, coef, span, boxes, h, consts, xcol, best, fid)
+            _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
             _shade_band(
                 v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels,
@@ -1876,8 +1883,7 @@ def _render_backward(
     want_bg = grad_background.shape[0] > 0
     want_alpha = grad_alpha.shape[0] > 0
     has_colors = colors.shape[0] > 0
-    has_texture = uv_faces.shape[0] > 0
-    textured = has_texture and not has_colors  # the albedo: colors, texture, gray
+    textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     gbuf = np.empty((3, GRAD_LANES), hv.dtype)  # the image gradients of a chunk of a run
     n_tex_views = _texture_views(texels, levels)
     proj, _ = _project(hv)
@@ -1918,6 +1924,7 @@ def _render_backward(
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         t_view = min(v, n_tex_views - 1)
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
+        albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
         glx = gly = glz = zero
         for r in range(h):
             c = 0
@@ -1944,11 +1951,9 @@ def _render_backward(
                 a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
                     _run_start(hv, faces, f, v, r, c)
                 )
-                pn = _plane3(normals, tn, a, b, k, d0, d1, d2, q0, q1, q2)
-                pp = _plane3(points, tp, a, b, k, d0, d1, d2, q0, q1, q2)
-                pa = (zero, zero, zero, zero, zero, zero)
-                if has_colors:
-                    pa = _plane3(colors, tc, a, b, k, d0, d1, d2, q0, q1, q2)
+                pn, pp, pa = _run_planes(
+                    normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
+                )
                 # sums over the run: of the normal's gradient / s_t and t·it (6), of the albedo's
                 # (vertex colors) or uv's (6), of the mean m / s_t and t·it (2)
                 seven = (zero, zero, zero, zero, zero, zero, zero)
