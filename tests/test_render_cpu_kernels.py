@@ -88,6 +88,51 @@ def test_numba_antialias_and_interpolation_equal_the_torch_path_with_gradients()
     assert blended > 100  # silhouettes were blended (the gradients reach their vertices)
 
 
+def test_silhouette_mask_keeps_every_pair_of_the_full_scan():
+    """The pair scan visits only pixels near silhouette edges: the same pairs as a scan of
+    every pixel (an all-ones mask), on the test scenes and on a bumpy sphere whose folds make
+    silhouettes inside the outline."""
+    import numpy as np
+
+    from textmesh4d.render import cpu_kernels
+    from textmesh4d.render.rasterizer import homogeneous_pixels
+
+    g = torch.Generator().manual_seed(5)
+    v, f = uv_sphere(25, 48, radius=0.8)
+    bumpy = v * (1.0 + 0.15 * torch.rand(v.shape[0], 1, generator=g))
+    cams = Cameras.orbit(torch.tensor([5.0, 40.0]), torch.tensor([0.0, 200.0]), 2.3, 40.0, (90, 70))
+    scenes = list(_scenes()) + [("bumpy", cams.transform_points(bumpy.expand(2, -1, -1)), f, cams)]
+    for name, pos, faces, cams in scenes:
+        res = cams.resolution
+        frags = rasterize(pos, faces, res, near=cams.near, far=cams.far, backend="numba")
+        b, (h, w) = pos.shape[0], res
+        face_id = frags.face_id.reshape(b, h, w).numpy().astype(np.int64)
+        depth = torch.full((b * h * w,), float("inf"), dtype=pos.dtype)
+        depth[frags.pixel] = frags.view_depth
+        depth = depth.reshape(b, h, w).numpy()
+        hv = homogeneous_pixels(pos, res)
+        cw = hv[..., 2]
+        proj = (hv[..., :2] / torch.where(cw > 0, cw, torch.ones_like(cw))[..., None]).numpy()
+        faces_n = faces.numpy()
+        topology = cpu_kernels.edge_topology(faces_n, pos.shape[1])
+        orient = np.zeros(faces.shape[0], proj.dtype)
+        front = np.zeros(faces.shape[0], np.bool_)
+        for view in range(b):
+            cpu_kernels._face_orientation(proj, cw.numpy(), view, faces_n, orient, front)
+            found = []
+            every = cpu_kernels._pair_mask(h, w)
+            every[:, :w] = 1
+            for mask in (cpu_kernels._pair_mask(h, w), every):
+                pairs, n = cpu_kernels._view_pairs(
+                    view, face_id[view], depth[view], proj, faces_n, topology, orient, front,
+                    32, np.empty((8, 4), np.int64), 0, mask,
+                )  # fmt: skip
+                found.append(pairs[:n])
+                assert not mask.any(), name  # left clear for the next view
+            assert len(found[1]) > 0 or name.startswith("grid"), name
+            np.testing.assert_array_equal(found[0], found[1], err_msg=name)
+
+
 def test_backend_selection_errors_are_render_errors():
     pos, faces = next(iter(_scenes()))[1:3]
     with pytest.raises(RenderError, match="unknown backend"):

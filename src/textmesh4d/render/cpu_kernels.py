@@ -636,8 +636,68 @@ def _face_orientation(proj, cw, v, faces, orient, front):
         front[f] = cw[v, k0] > 0 and cw[v, k1] > 0 and cw[v, k2] > 0
 
 
+# pixels farther than this (in pixels, beyond one) from every silhouette edge are not
+# scanned for pairs: well above the rounding of the walk's crossings
+MARK_MARGIN = 0.05
+
+
+@njit(cache=True, inline="always")
+def _mark_row_span(mask, r, x_lo, x_hi, w):
+    """Set mask[r, c] for the columns whose centers lie in [x_lo, x_hi] (clamped to the row)."""
+    lo, hi = max(_ceil(x_lo - 0.5), 0), min(_floor(x_hi - 0.5), w - 1)
+    for c in range(lo, hi + 1):
+        mask[r, c] = 1
+
+
 @njit(cache=True)
-def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n):
+def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
+    """Set mask (H, ≥W) uint8 at the pixels of (H, W) images whose center is within (Chebyshev) distance
+    1 + MARK_MARGIN of a silhouette edge of view v: an edge of a face in front of the eye
+    whose neighbor across it is missing, not in front, or winds the other way (orient, front
+    of :func:`_face_orientation`) — the only edges where :func:`_view_pairs`' walk leaves the
+    surface. A pair's segment crosses such an edge within one pixel of both its centers, so
+    the pairs of unmarked pixels blend nothing.
+    """
+    h = mask.shape[0]
+    reach = 1.0 + MARK_MARGIN
+    for f in range(faces.shape[0]):
+        if not front[f] or orient[f] == 0:
+            continue  # no walk starts or goes on here
+        for i in range(3):
+            nb = topology[f, i]
+            if nb >= 0 and front[nb] and orient[nb] == orient[f]:
+                continue
+            ka, kb = faces[f, (i + 1) % 3], faces[f, (i + 2) % 3]
+            ax, ay = float(proj[v, ka, 0]), float(proj[v, ka, 1])
+            bx, by = float(proj[v, kb, 0]), float(proj[v, kb, 1])
+            if not (
+                math.isfinite(ax) and math.isfinite(ay) and math.isfinite(bx) and math.isfinite(by)
+            ):
+                continue  # its walks meet NaN and end without a pair
+            if ay > by:
+                ax, ay, bx, by = bx, by, ax, ay
+            r_lo = max(_ceil(ay - reach - 0.5), 0)
+            r_hi = min(_floor(by + reach - 0.5), h - 1)
+            for r in range(r_lo, r_hi + 1):
+                # the edge's x over the rows y ∈ [center − reach, center + reach] ∩ [ay, by]
+                y0 = max(r + 0.5 - reach, ay)
+                y1 = min(r + 0.5 + reach, by)
+                if by - ay > 1e-6 * (abs(ay) + abs(by) + 1.0):
+                    slope = (bx - ax) / (by - ay)
+                    x0, x1 = ax + (y0 - ay) * slope, ax + (y1 - ay) * slope
+                else:  # flat: the whole edge
+                    x0, x1 = ax, bx
+                _mark_row_span(mask, r, min(x0, x1) - reach, max(x0, x1) + reach, w)
+
+
+@njit(cache=True)
+def _pair_mask(h, w):
+    """The zero mask of :func:`_view_pairs` for (H, W) images: (H, W rounded up to 8) uint8."""
+    return np.zeros((h, (w + 7) // 8 * 8), np.uint8)
+
+
+@njit(cache=True)
+def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n, mask):
     """Append the blended silhouette pairs of view v to pairs (cap,4) int64 from row n, growing
     it when full; returns (pairs, new n). Rows: (p_in, p_out, a, b), flat pixel indices
     (v·H·W + r·W + c) of the nearer and the farther pixel and the rows (v·V + vertex) of the
@@ -649,76 +709,92 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     leaves the surface of the nearer pixel's face (followed across shared edges of alike
     faces, at most max_walk) before it reaches the farther pixel's face; horizontal pairs keep
     steep edges, vertical pairs flat ones. orient, front (F,): of view v
-    (:func:`_face_orientation`).
+    (:func:`_face_orientation`). Only pairs whose first pixel is near a silhouette edge are
+    tested (:func:`_mark_silhouettes`); mask (H, W rounded up to 8) uint8 comes and is left
+    all zero.
     """
     h, w = face_id.shape
     n_verts = proj.shape[1]
     dt = proj.dtype.type
     half = dt(0.5)
+    _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w)
+    words = mask.reshape(-1).view(np.uint64)  # 8 pixels at a time: most are unmarked
+    n_words = mask.shape[1] // 8
     for axis in range(2):
-        for r in range(h - axis):
-            for c in range(w - 1 + axis):
-                r2, c2 = r + axis, c + 1 - axis
-                fa, fb = face_id[r, c], face_id[r2, c2]
-                if fa == fb or (fa >= 0 and fb >= 0 and _adjacent_alike(fa, fb, topology, orient)):
+        for r in range(h):
+            for word in range(n_words):
+                if words[r * n_words + word] == 0:
                     continue
-                p_a, p_b = r * w + c, r2 * w + c2
-                if depth[r, c] <= depth[r2, c2]:
-                    p_in, p_out = p_a, p_b
-                else:
-                    p_in, p_out = p_b, p_a
-                # the walk: from p_in's face across shared edges along the segment between
-                # the two centers; (face, edge) where it leaves the surface, or none when it
-                # ends on the surface or reaches p_out's face first (in this body, not a
-                # helper: a call costs reference counting of its array arguments)
-                r_in, c_in = p_in // w, p_in % w
-                r_out, c_out = p_out // w, p_out % w
-                f_out = face_id[r_out, c_out]
-                cur = face_id[r_in, c_in]
-                face = edge = -1
-                if cur < 0 or not front[cur]:
-                    continue
-                ax, ay = dt(c_in) + half, dt(r_in) + half
-                bx, by = dt(c_out) + half, dt(r_out) + half
-                for _ in range(max_walk):
-                    s = orient[cur]
-                    t_exit = np.inf
-                    leave = 0
-                    for i in range(3):
-                        ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
-                        vax, vay = proj[v, ka, 0], proj[v, ka, 1]
-                        dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
-                        e0 = s * (dx * (ay - vay) - dy * (ax - vax))
-                        e1 = s * (dx * (by - vay) - dy * (bx - vax))
-                        t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
-                        if math.isnan(t_x):
-                            t_exit = np.nan
+                for c in range(8 * word, min(8 * word + 8, w)):
+                    if mask[r, c] == 0:
+                        continue
+                    if axis == 1:
+                        mask[r, c] = 0  # both scans done: leave the mask clear
+                    r2, c2 = r + axis, c + 1 - axis
+                    if r2 == h or c2 == w:
+                        continue
+                    fa, fb = face_id[r, c], face_id[r2, c2]
+                    if fa == fb or (
+                        fa >= 0 and fb >= 0 and _adjacent_alike(fa, fb, topology, orient)
+                    ):
+                        continue
+                    p_a, p_b = r * w + c, r2 * w + c2
+                    if depth[r, c] <= depth[r2, c2]:
+                        p_in, p_out = p_a, p_b
+                    else:
+                        p_in, p_out = p_b, p_a
+                    # the walk: from p_in's face across shared edges along the segment between
+                    # the two centers; (face, edge) where it leaves the surface, or none when it
+                    # ends on the surface or reaches p_out's face first (in this body, not a
+                    # helper: a call costs reference counting of its array arguments)
+                    r_in, c_in = p_in // w, p_in % w
+                    r_out, c_out = p_out // w, p_out % w
+                    f_out = face_id[r_out, c_out]
+                    cur = face_id[r_in, c_in]
+                    face = edge = -1
+                    if cur < 0 or not front[cur]:
+                        continue
+                    ax, ay = dt(c_in) + half, dt(r_in) + half
+                    bx, by = dt(c_out) + half, dt(r_out) + half
+                    for _ in range(max_walk):
+                        s = orient[cur]
+                        t_exit = np.inf
+                        leave = 0
+                        for i in range(3):
+                            ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
+                            vax, vay = proj[v, ka, 0], proj[v, ka, 1]
+                            dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
+                            e0 = s * (dx * (ay - vay) - dy * (ax - vax))
+                            e1 = s * (dx * (by - vay) - dy * (bx - vax))
+                            t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
+                            if math.isnan(t_x):
+                                t_exit = np.nan
+                                break
+                            if t_x < t_exit:
+                                t_exit, leave = t_x, i
+                        if not t_exit <= 1.0:
+                            break  # the segment ends on this face (or NaN)
+                        nb = topology[cur, leave]
+                        if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
+                            face, edge = cur, leave
                             break
-                        if t_x < t_exit:
-                            t_exit, leave = t_x, i
-                    if not t_exit <= 1.0:
-                        break  # the segment ends on this face (or NaN)
-                    nb = topology[cur, leave]
-                    if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
-                        face, edge = cur, leave
-                        break
-                    if nb == f_out:
-                        break
-                    cur = nb
-                if face < 0:
-                    continue
-                ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
-                dx = proj[v, kb, 0] - proj[v, ka, 0]
-                dy = proj[v, kb, 1] - proj[v, ka, 1]
-                if (abs(dy) >= abs(dx)) != (axis == 0):
-                    continue
-                if n == pairs.shape[0]:
-                    grown = np.empty((2 * n + 256, 4), np.int64)
-                    grown[:n] = pairs[:n]
-                    pairs = grown
-                pairs[n, 0], pairs[n, 1] = v * h * w + p_in, v * h * w + p_out
-                pairs[n, 2], pairs[n, 3] = v * n_verts + ka, v * n_verts + kb
-                n += 1
+                        if nb == f_out:
+                            break
+                        cur = nb
+                    if face < 0:
+                        continue
+                    ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
+                    dx = proj[v, kb, 0] - proj[v, ka, 0]
+                    dy = proj[v, kb, 1] - proj[v, ka, 1]
+                    if (abs(dy) >= abs(dx)) != (axis == 0):
+                        continue
+                    if n == pairs.shape[0]:
+                        grown = np.empty((2 * n + 256, 4), np.int64)
+                        grown[:n] = pairs[:n]
+                        pairs = grown
+                    pairs[n, 0], pairs[n, 1] = v * h * w + p_in, v * h * w + p_out
+                    pairs[n, 2], pairs[n, 3] = v * n_verts + ka, v * n_verts + kb
+                    n += 1
     return pairs, n
 
 
@@ -735,10 +811,11 @@ def silhouette_pairs(face_id, depth, proj, cw, faces, topology, max_walk):
     front = np.zeros(n_faces, np.bool_)
     pairs = np.empty((1024, 4), np.int64)
     n = 0
+    mask = _pair_mask(face_id.shape[1], face_id.shape[2])
     for v in range(face_id.shape[0]):
         _face_orientation(proj, cw, v, faces, orient, front)
         pairs, n = _view_pairs(
-            v, face_id[v], depth[v], proj, faces, topology, orient, front, max_walk, pairs, n
+            v, face_id[v], depth[v], proj, faces, topology, orient, front, max_walk, pairs, n, mask
         )
     return pairs[:n].copy()
 
@@ -1697,6 +1774,7 @@ def _render_forward(
     front = np.zeros(n_faces, np.bool_)
     pairs = np.empty((1024, 4), np.int64)
     n_pairs = 0
+    mask = _pair_mask(h, w)
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
     half = dt(0.5)
     n_tex_views = _texture_views(texels, levels)
@@ -1720,8 +1798,9 @@ def _render_forward(
         _face_orientation(proj, cw, v, faces, orient, front)
         start = n_pairs
         pairs, n_pairs = _view_pairs(
-            v, face_id[v], depth, proj, faces, topology, orient, front, max_walk, pairs, n_pairs
-        )
+            v, face_id[v], depth, proj, faces, topology, orient, front, max_walk, pairs, n_pairs,
+            mask,
+        )  # fmt: skip
         if pair_colors.shape[0] < pairs.shape[0]:
             grown = np.empty((pairs.shape[0], 2, 4), rgb.dtype)
             grown[:start] = pair_colors[:start]
