@@ -19,6 +19,7 @@ threads, so memory is per case. Times are medians of ``--repeats`` runs after a 
 
     python benchmarks/render.py                  # full table (a few minutes)
     python benchmarks/render.py --quick          # 10k faces, 128² and 256², batch 1 and 16
+    python benchmarks/render.py --faces 10000 --resolutions 512 --batches 16   # one case
     python benchmarks/render.py --json out.json
     python benchmarks/render.py --device cuda    # CUDA, when present
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
@@ -210,6 +211,17 @@ def _deodr_available() -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="10k faces at 128² and 256² only")
+    parser.add_argument(
+        "--faces",
+        type=int,
+        nargs="+",
+        choices=sorted(MESHES),
+        help="only these mesh sizes (default: all of the table)",
+    )
+    parser.add_argument(
+        "--resolutions", type=int, nargs="+", help="only these image sizes (of 128, 256, 512)"
+    )
+    parser.add_argument("--batches", type=int, nargs="+", help="only these batch sizes (of 1, 16)")
     parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
@@ -249,7 +261,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
 
-    cases = QUICK_CASES if args.quick else FULL_CASES
+    cases = [
+        (f, r, b)
+        for f, r, b in (QUICK_CASES if args.quick else FULL_CASES)
+        if (args.faces is None or f in args.faces)
+        and (args.resolutions is None or r in args.resolutions)
+        and (args.batches is None or b in args.batches)
+    ]
+    if not cases:
+        parser.error("no case of the table matches --faces/--resolutions/--batches")
     with_deodr = _deodr_available() and not args.no_deodr
     if not with_deodr:
         print(
