@@ -1996,7 +1996,7 @@ def _render_backward(
         _project_backward(hv, pairs[m, 2], gax, gay, grad_hv)
         _project_backward(hv, pairs[m, 3], gbx, gby, grad_hv)
     order = np.argsort(corr_pixel, kind="mergesort")
-    next_corr = 0
+    next_corr, n_corr = 0, order.shape[0]
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2009,16 +2009,24 @@ def _render_backward(
             c = 0
             while c < w:
                 f = face_id[v, r, c]
+                if f < 0 and not want_bg:  # nothing to do until the next covered pixel
+                    c += 1
+                    while c < w and face_id[v, r, c] < 0:
+                        c += 1
+                    continue
                 if f < 0:
                     p = (v * h + r) * w + c
                     g0, g1, g2, next_corr = _pixel_gradient(
                         grad_rgb, corr, corr_pixel, order, next_corr, p
                     )
-                    if want_bg:
-                        grad_background[p, 0], grad_background[p, 1] = g0, g1
-                        grad_background[p, 2] = g2
+                    grad_background[p, 0], grad_background[p, 1] = g0, g1
+                    grad_background[p, 2] = g2
                     c += 1
                     continue
+                # the corrections of skipped background pixels are not needed
+                p = (v * h + r) * w + c
+                while next_corr < n_corr and corr_pixel[order[next_corr]] < p:
+                    next_corr += 1
                 # a run of pixels showing face f (:func:`_run_start`). Along it the
                 # barycentrics are (d_i + t·q_i)/s_t, so every gradient the run adds to the
                 # corners is a combination of a few sums over it, kept in registers: of
