@@ -1554,8 +1554,10 @@ class VertexNormals(torch.autograd.Function):
 # What backward needs is the int32 face-id image, the blended pairs and the unblended colors
 # of their two pixels. The backward kernel walks the same runs, recomputes each covered
 # pixel's shading (:data:`GRAD_LANES` at a time) and pushes the image gradient through it;
-# the barycentrics' share of a run reaches its corners from a few sums over the run
-# (:func:`_run_sums`, :func:`_run_bary_backward`); the blend's gradient is routed the same way
+# a run's share reduces to a few sums over it (:func:`_run_sums`), added to its face's sums
+# (:func:`_fold_run`), and after the view's rows each face seen passes them to its corners'
+# attributes and positions once (:func:`_scatter_face_plane`, :func:`_face_bary_backward`:
+# the edge functions are linear in the pixel's column and row); the blend's gradient is routed the same way
 # to the pixels of each pair, and through the edge crossing to the projected silhouette
 # vertices.
 # Images and gradients equal the fragment path's (to rounding: sums are taken in another
@@ -1875,72 +1877,105 @@ def _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean):
     )  # fmt: skip
 
 
+# The face sums of the backward (FACE_SUMS per face and view): for each of the 7 run sums'
+# quantities q (the normal's gradient / s (3), the albedo's or uv's (3), the mean m / s (1)),
+# Σ q, Σ Δc·q and Σ Δr·q over the face's pixels, Δc, Δr their column and row from the face's
+# reference pixel (its first run's first pixel). A face shows in a run per row it spans
+# (about 11 at 10k faces, 512²): its corners are scattered to once, not per run.
+FACE_SUMS = 21
+
+
 @njit(cache=True, inline="always")
-def _corner_sums(table, t, row, sx, sy, sz, tx, ty, tz, sm, tm):
-    """(E, F) of a run's corner through the normals table (B|1,V,3) row t: its value ·
-    (sx, sy, sz) − sm and · (tx, ty, tz) − tm."""
+def _fold_run(sums, f, acc, dc, dr):
+    """Add a run's sums acc (14, :func:`_run_sums`) to face f's row of sums (F, FACE_SUMS); the
+    run starts dc columns and dr rows from the face's reference pixel. Σ Δc·q over the run is
+    dc·Σ q + Σ t·q, Σ Δr·q is dr·Σ q."""
+    sums[f, 0] += acc[0]
+    sums[f, 1] += dc * acc[0] + acc[3]
+    sums[f, 2] += dr * acc[0]
+    sums[f, 3] += acc[1]
+    sums[f, 4] += dc * acc[1] + acc[4]
+    sums[f, 5] += dr * acc[1]
+    sums[f, 6] += acc[2]
+    sums[f, 7] += dc * acc[2] + acc[5]
+    sums[f, 8] += dr * acc[2]
+    sums[f, 9] += acc[6]
+    sums[f, 10] += dc * acc[6] + acc[9]
+    sums[f, 11] += dr * acc[6]
+    sums[f, 12] += acc[7]
+    sums[f, 13] += dc * acc[7] + acc[10]
+    sums[f, 14] += dr * acc[7]
+    sums[f, 15] += acc[8]
+    sums[f, 16] += dc * acc[8] + acc[11]
+    sums[f, 17] += dr * acc[8]
+    sums[f, 18] += acc[12]
+    sums[f, 19] += dc * acc[12] + acc[13]
+    sums[f, 20] += dr * acc[12]
+
+
+@njit(cache=True, inline="always")
+def _corner_sums(table, t, row, sums, f, j0):
+    """(E, E_c, E_r) of a face's corner through table (B|1,V,3) row t: the sums over the
+    face's pixels (:data:`FACE_SUMS`) of its value · the gradient of quantities j0..j0+2 (/s),
+    plain and Δc-, Δr-weighted."""
+    v0, v1, v2 = table[t, row, 0], table[t, row, 1], table[t, row, 2]
+    b0, b1, b2 = 3 * j0, 3 * j0 + 3, 3 * j0 + 6
     return (
-        table[t, row, 0] * sx + table[t, row, 1] * sy + table[t, row, 2] * sz - sm,
-        table[t, row, 0] * tx + table[t, row, 1] * ty + table[t, row, 2] * tz - tm,
+        v0 * sums[f, b0] + v1 * sums[f, b1] + v2 * sums[f, b2],
+        v0 * sums[f, b0 + 1] + v1 * sums[f, b1 + 1] + v2 * sums[f, b2 + 1],
+        v0 * sums[f, b0 + 2] + v1 * sums[f, b1 + 2] + v2 * sums[f, b2 + 2],
     )
 
 
 @njit(cache=True, inline="always")
-def _add_corner_sums(ef, table, t, row, s0, s1, s2, t0, t1, t2):
-    """(E, F) of :func:`_corner_sums` plus the albedo table's share."""
+def _add_uv_sums(ef, uvs, row, sums, f):
+    """(E, E_c, E_r) of :func:`_corner_sums` plus the texture coordinates' share (uvs (T,2)
+    row; the uv gradients in the albedo slots 3 and 4)."""
+    u, w = uvs[row, 0], uvs[row, 1]
     return (
-        ef[0] + table[t, row, 0] * s0 + table[t, row, 1] * s1 + table[t, row, 2] * s2,
-        ef[1] + table[t, row, 0] * t0 + table[t, row, 1] * t1 + table[t, row, 2] * t2,
+        ef[0] + u * sums[f, 9] + w * sums[f, 12],
+        ef[1] + u * sums[f, 10] + w * sums[f, 13],
+        ef[2] + u * sums[f, 11] + w * sums[f, 14],
     )
 
 
 @njit(cache=True, inline="always")
-def _add_uv_sums(ef, uvs, row, su, sv, tu, tv):
-    """(E, F) of :func:`_corner_sums` plus the texture coordinates' share (uvs (T,2) row)."""
-    return ef[0] + uvs[row, 0] * su + uvs[row, 1] * sv, ef[1] + uvs[row, 0] * tu + uvs[row, 1] * tv
+def _scatter_face_plane(grad, t, a, b, k, d, q, s_row, sums, f, j0):
+    """grad[t, corner] += Σ over face f's pixels of b_corner·g for the gradient g of
+    quantities j0..j0+2 (/s): b_i·s = d_i + Δc·q_i + Δr·s_i, with the edge functions d (3) at
+    the face's reference pixel and their steps q (3) per column and s_row (3) per row."""
+    for ch in range(3):
+        base = 3 * (j0 + ch)
+        g1, gc, gr = sums[f, base], sums[f, base + 1], sums[f, base + 2]
+        grad[t, a, ch] += d[0] * g1 + q[0] * gc + s_row[0] * gr
+        grad[t, b, ch] += d[1] * g1 + q[1] * gc + s_row[1] * gr
+        grad[t, k, ch] += d[2] * g1 + q[2] * gc + s_row[2] * gr
 
 
 @njit(cache=True, inline="always")
-def _scatter_plane(grad, t, a, b, k, d0, d1, d2, q0, q1, q2, sx, sy, sz, tx, ty, tz):
-    """grad[t, corner] += Σ over a run of b_corner·g, which is d_i·(sx, sy, sz) + q_i·(tx, ty,
-    tz) for the run's sums of g/s_t and t·g/s_t (:func:`_run_start`)."""
-    grad[t, a, 0] += d0 * sx + q0 * tx
-    grad[t, a, 1] += d0 * sy + q0 * ty
-    grad[t, a, 2] += d0 * sz + q0 * tz
-    grad[t, b, 0] += d1 * sx + q1 * tx
-    grad[t, b, 1] += d1 * sy + q1 * ty
-    grad[t, b, 2] += d1 * sz + q1 * tz
-    grad[t, k, 0] += d2 * sx + q2 * tx
-    grad[t, k, 1] += d2 * sy + q2 * ty
-    grad[t, k, 2] += d2 * sz + q2 * tz
+def _face_bary_backward(grad_hv, v, corners, pr, pc, x, y, wc, e):
+    """Add to grad_hv (B,V,3) the gradient of a face's barycentrics w.r.t. its corners' (X, Y,
+    w) from e[i] = (E_i, E_c,i, E_r,i): the sums of e_i = ∂L/∂d_i over its pixels, plain and
+    weighted by Δc, Δr from its reference pixel, whose center is (pr, pc), where the corners'
+    shifted coordinates are x, y (3 each; clip w: wc).
 
-
-@njit(cache=True, inline="always")
-def _run_bary_backward(grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, wb, wk, ea, eb, ek):
-    """Add to grad_hv (B,V,3) the gradient of a run's barycentrics w.r.t. its corners' (X, Y, w)
-    from the sums E_i = Σ e_i, F_i = Σ t·e_i (ea, eb, ek) of e_i = ∂L/∂d_i over the run.
-
-    Per pixel (as :func:`_bary_grad_at`) ∂L/∂X_a = e_1·(−y_2) + e_2·y_1 with y_i constant along
-    the row; ∂L/∂Y_a = e_1·x_2 − e_2·x_1 with x_i = x_i(0) − t·w_i; ∂L/∂w_i = −pc·∂L/∂X_i −
-    pr·∂L/∂Y_i with pc = pc(0) + t: all sums over the run follow from E and F.
+    Per pixel (as :func:`_bary_grad_at`), with j1, j2 the corners after j: ∂L/∂X_j =
+    e_j2·y_j1 − e_j1·y_j2 and ∂L/∂Y_j = e_j1·x_j2 − e_j2·x_j1, where y_i = y_i(ref) − Δr·w_i
+    and x_i = x_i(ref) − Δc·w_i; ∂L/∂w_j = −px·∂L/∂X_j − py·∂L/∂Y_j, whose Δc·Δr terms
+    cancel: every sum over the face follows from E, E_c and E_r.
     """
-    e0, f0 = ea
-    e1, f1 = eb
-    e2, f2 = ek
-    gx0, gx1, gx2 = y1 * e2 - y2 * e1, y2 * e0 - y0 * e2, y0 * e1 - y1 * e0
-    hx0, hx1, hx2 = y1 * f2 - y2 * f1, y2 * f0 - y0 * f2, y0 * f1 - y1 * f0  # Σ t·∂L/∂X_i
-    gy0 = (x2 * e1 - wk * f1) - (x1 * e2 - wb * f2)
-    gy1 = (x0 * e2 - wa * f2) - (x2 * e0 - wk * f0)
-    gy2 = (x1 * e0 - wb * f0) - (x0 * e1 - wa * f1)
-    grad_hv[v, a, 0] += gx0
-    grad_hv[v, b, 0] += gx1
-    grad_hv[v, k, 0] += gx2
-    grad_hv[v, a, 1] += gy0
-    grad_hv[v, b, 1] += gy1
-    grad_hv[v, k, 1] += gy2
-    grad_hv[v, a, 2] += -(pc * gx0 + hx0) - pr * gy0
-    grad_hv[v, b, 2] += -(pc * gx1 + hx1) - pr * gy1
-    grad_hv[v, k, 2] += -(pc * gx2 + hx2) - pr * gy2
+    for j in range(3):
+        j1, j2 = (j + 1) % 3, (j + 2) % 3
+        e1, c1, r1 = e[j1]
+        e2, c2, r2 = e[j2]
+        gx = (y[j1] * e2 - wc[j1] * r2) - (y[j2] * e1 - wc[j2] * r1)
+        gy = (x[j2] * e1 - wc[j2] * c1) - (x[j1] * e2 - wc[j1] * c2)
+        hx = y[j1] * c2 - y[j2] * c1  # Σ Δc·∂L/∂X_j, less its Δc·Δr terms
+        hy = x[j2] * r1 - x[j1] * r2  # Σ Δr·∂L/∂Y_j, less the same
+        row = corners[j]
+        grad_hv[v, row, 0] += gx
+        grad_hv[v, row, 1] += gy
+        grad_hv[v, row, 2] += -(pc * gx + hx) - (pr * gy + hy)
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract", "reassoc"})
@@ -1997,6 +2032,13 @@ def _render_backward(
         _project_backward(hv, pairs[m, 3], gbx, gby, grad_hv)
     order = np.argsort(corr_pixel, kind="mergesort")
     next_corr, n_corr = 0, order.shape[0]
+    # per face of the current view: its sums (FACE_SUMS), reference pixel (row, column; −1:
+    # not seen yet) and the faces seen, in order
+    n_faces = faces.shape[0]
+    face_sums = np.empty((n_faces, FACE_SUMS), hv.dtype)
+    face_ref = np.full((n_faces, 2), -1, np.int64)
+    seen = np.empty(n_faces, np.int64)
+    n_seen = 0
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2105,30 +2147,51 @@ def _render_backward(
                             gly += g_d * ny if ok else zero
                             glz += g_d * nz if ok else zero
                             acc = _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean)
-                sx, sy, sz, tx, ty, tz, s0, s1, s2, t0, t1, t2, sm, tm = acc
-                # e_i = (∂L/∂b_i − m)/s per pixel, summed (E) and t-weighted (F) over the run
-                ea = _corner_sums(normals, tn, a, sx, sy, sz, tx, ty, tz, sm, tm)
-                eb = _corner_sums(normals, tn, b, sx, sy, sz, tx, ty, tz, sm, tm)
-                ek = _corner_sums(normals, tn, k, sx, sy, sz, tx, ty, tz, sm, tm)
-                if has_colors:
-                    ea = _add_corner_sums(ea, colors, tc, a, s0, s1, s2, t0, t1, t2)
-                    eb = _add_corner_sums(eb, colors, tc, b, s0, s1, s2, t0, t1, t2)
-                    ek = _add_corner_sums(ek, colors, tc, k, s0, s1, s2, t0, t1, t2)
-                    _scatter_plane(
-                        grad_colors, tc, a, b, k, d0, d1, d2, q0, q1, q2, s0, s1, s2, t0, t1, t2
-                    )
-                elif textured:
-                    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
-                    ea = _add_uv_sums(ea, uvs, c0, s0, s1, t0, t1)
-                    eb = _add_uv_sums(eb, uvs, c1, s0, s1, t0, t1)
-                    ek = _add_uv_sums(ek, uvs, c2, s0, s1, t0, t1)
-                _scatter_plane(
-                    grad_normals, tn, a, b, k, d0, d1, d2, q0, q1, q2, sx, sy, sz, tx, ty, tz
-                )
-                _run_bary_backward(
-                    grad_hv, v, a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, wa, wb, wk, ea, eb, ek
-                )
+                # the run's sums join its face's: the corners get their gradients once per
+                # face and view, after the rows
+                if face_ref[f, 0] < 0:
+                    face_ref[f, 0], face_ref[f, 1] = r, c
+                    seen[n_seen] = f
+                    n_seen += 1
+                    face_sums[f, :] = zero
+                _fold_run(face_sums, f, acc, dt(c - face_ref[f, 1]), dt(r - face_ref[f, 0]))
                 c = end
+        for m in range(n_seen):
+            f = seen[m]
+            r0, c0 = face_ref[f, 0], face_ref[f, 1]
+            face_ref[f, 0] = -1
+            a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
+                _run_start(hv, faces, f, v, r0, c0)
+            )
+            # the edge functions' steps per row: ∂d_i/∂y = w_j·x_k − x_j·w_k
+            s_row = (wb * x2 - x1 * wk, wk * x0 - x2 * wa, wa * x1 - x0 * wb)
+            d, q = (d0, d1, d2), (q0, q1, q2)
+            # e_i = (∂L/∂b_i − m)/s per pixel, summed plain, Δc- and Δr-weighted (slot 6: m)
+            ms = (face_sums[f, 18], face_sums[f, 19], face_sums[f, 20])
+            ea = _corner_sums(normals, tn, a, face_sums, f, 0)
+            eb = _corner_sums(normals, tn, b, face_sums, f, 0)
+            ek = _corner_sums(normals, tn, k, face_sums, f, 0)
+            if has_colors:
+                ca = _corner_sums(colors, tc, a, face_sums, f, 3)
+                cb = _corner_sums(colors, tc, b, face_sums, f, 3)
+                ck = _corner_sums(colors, tc, k, face_sums, f, 3)
+                ea = (ea[0] + ca[0], ea[1] + ca[1], ea[2] + ca[2])
+                eb = (eb[0] + cb[0], eb[1] + cb[1], eb[2] + cb[2])
+                ek = (ek[0] + ck[0], ek[1] + ck[1], ek[2] + ck[2])
+                _scatter_face_plane(grad_colors, tc, a, b, k, d, q, s_row, face_sums, f, 3)
+            elif textured:
+                ea = _add_uv_sums(ea, uvs, uv_faces[f, 0], face_sums, f)
+                eb = _add_uv_sums(eb, uvs, uv_faces[f, 1], face_sums, f)
+                ek = _add_uv_sums(ek, uvs, uv_faces[f, 2], face_sums, f)
+            ea = (ea[0] - ms[0], ea[1] - ms[1], ea[2] - ms[2])
+            eb = (eb[0] - ms[0], eb[1] - ms[1], eb[2] - ms[2])
+            ek = (ek[0] - ms[0], ek[1] - ms[1], ek[2] - ms[2])
+            _scatter_face_plane(grad_normals, tn, a, b, k, d, q, s_row, face_sums, f, 0)
+            _face_bary_backward(
+                grad_hv, v, (a, b, k), pr, pc, (x0, x1, x2), (y0, y1, y2), (wa, wb, wk),
+                (ea, eb, ek),
+            )  # fmt: skip
+        n_seen = 0
         grad_light[tl, 0] += glx
         grad_light[tl, 1] += gly
         grad_light[tl, 2] += glz
