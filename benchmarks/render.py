@@ -15,7 +15,9 @@ other load on a shared machine does not inflate them; on CUDA, wall time after a
 And, when ``deodr`` imports, DEODR's ``Scene3D.render`` / ``render_backward`` on the same
 meshes and views (CPU, one view at a time, its default back-face culling and edge
 overdraw antialiasing). Every case runs in a fresh process with the given number of
-threads, so memory is per case. Times are medians of ``--repeats`` runs after a warm-up.
+threads, so memory is per case. Times are the median (``--stat min``: the fastest) of
+``--repeats`` runs after a warm-up; the JSON has both. On a shared or virtual machine,
+whose neighbours steal time in bursts, the fastest run is the stable statistic.
 
     python benchmarks/render.py                  # full table (a few minutes)
     python benchmarks/render.py --quick          # 10k faces, 128² and 256², batch 1 and 16
@@ -51,14 +53,14 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _timed(fn, repeats: int, clock=time.perf_counter) -> float:
+def _timed(fn, repeats: int, clock=time.perf_counter) -> tuple[float, float]:
     fn()  # warm-up: first-call allocations
     times = []
     for _ in range(repeats):
         start = clock()
         fn()
         times.append(clock() - start)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def _scene(target_faces: int, resolution: int, batch: int, device: str):
@@ -162,6 +164,10 @@ def _worker(
         t_both = _timed(forward_backward, repeats, clock)
         peak = _peak_rss_mib() - before
     return {
+        "forward_ms_per_frame_min": 1000.0 * t_fwd[1] / batch,
+        "forward_backward_ms_per_frame_min": 1000.0 * t_both[1] / batch,
+        "forward_ms_per_frame_median": 1000.0 * t_fwd[0] / batch,
+        "forward_backward_ms_per_frame_median": 1000.0 * t_both[0] / batch,
         "method": method,
         "faces": int(faces.shape[0]),
         "resolution": resolution,
@@ -169,8 +175,6 @@ def _worker(
         "device": device,
         "backend": backend if method == "ours" else "deodr",
         "cull_backfaces": cull if method == "ours" else True,
-        "forward_ms_per_frame": 1000.0 * t_fwd / batch,
-        "forward_backward_ms_per_frame": 1000.0 * t_both / batch,
         "peak_mib": peak,
     }
 
@@ -197,7 +201,10 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
             file=sys.stderr,
         )
         return None
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    for key in ("forward_ms_per_frame", "forward_backward_ms_per_frame"):
+        result[key] = result[f"{key}_{args.stat}"]
+    return result
 
 
 def _deodr_available() -> bool:
@@ -223,7 +230,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--batches", type=int, nargs="+", help="only these batch sizes (of 1, 16)")
     parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case")
+    parser.add_argument(
+        "--stat",
+        choices=("median", "min"),
+        default="median",
+        help="what the table shows of the timed runs (the JSON has both)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--device", default="cpu", help="device of our renderer (cpu, cuda)")
     parser.add_argument(
@@ -283,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.threads} thread(s), device {args.device}, backend {args.backend}, "
-          f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}")  # fmt: skip
+          f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}, "
+          f"{args.stat} of {args.repeats} runs")  # fmt: skip
     print(header)
     print("-" * len(header))
     for target, res, batch in cases:
@@ -326,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
                 "device": args.device,
                 "backend": args.backend,
                 "cull_backfaces": args.cull_backfaces,
+                "stat": args.stat,
+                "repeats": args.repeats,
                 "cases": rows,
             },
         )
