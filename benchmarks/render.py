@@ -22,6 +22,7 @@ whose neighbours steal time in bursts, the fastest run is the stable statistic.
     python benchmarks/render.py                  # full table (a few minutes)
     python benchmarks/render.py --quick          # 10k faces, 128² and 256², batch 1 and 16
     python benchmarks/render.py --faces 10000 --resolutions 512 --batches 16   # one case
+    python benchmarks/render.py --rounds 3 --stat min  # steadier on a shared machine
     python benchmarks/render.py --json out.json
     python benchmarks/render.py --device cuda    # CUDA, when present
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
@@ -232,6 +233,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case")
     parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="run the whole table this many times; each case keeps its fastest round",
+    )
+    parser.add_argument(
         "--stat",
         choices=("median", "min"),
         default="median",
@@ -289,7 +296,6 @@ def main(argv: list[str] | None = None) -> int:
             "DEODR is not importable (pip install deodr): timing our renderer only", file=sys.stderr
         )
     rows: list[dict] = []
-    deodr_rows: dict[tuple[int, int], dict] = {}
     header = (
         f"{'faces':>7} {'res':>5} {'B':>3} | {'fwd ms/f':>9} {'f+b ms/f':>9} {'peak MiB':>9}"
         f" | {'DEODR fwd':>9} {'DEODR f+b':>9} | {'fwd ratio':>9} {'f+b ratio':>9}"
@@ -297,22 +303,36 @@ def main(argv: list[str] | None = None) -> int:
     print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.threads} thread(s), device {args.device}, backend {args.backend}, "
           f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}, "
-          f"{args.stat} of {args.repeats} runs")  # fmt: skip
+          f"{args.stat} of {args.repeats} runs, best of {args.rounds} round(s)")  # fmt: skip
     print(header)
     print("-" * len(header))
+    # each round runs every case (ours, then DEODR once per mesh and size: its per-frame cost
+    # does not depend on the batch); a case keeps its fastest round, time by time
+    best: dict[tuple, dict] = {}
+    best_deodr: dict[tuple[int, int], dict] = {}
+    times = ("forward_ms_per_frame", "forward_backward_ms_per_frame")
+    for round_ in range(args.rounds):
+        if args.rounds > 1:
+            print(f"round {round_ + 1} of {args.rounds}", file=sys.stderr)
+        done_deodr: set[tuple[int, int]] = set()
+        for target, res, batch in cases:
+            ours = _run_case("ours", target, res, batch, args)
+            if ours is not None:
+                kept = best.setdefault((target, res, batch), ours)
+                for key in times:
+                    kept[key] = min(kept[key], ours[key])
+            if with_deodr and (target, res) not in done_deodr:
+                done_deodr.add((target, res))
+                ref = _run_case("deodr", target, res, min(batch, 4), args)
+                if ref is not None:
+                    kept = best_deodr.setdefault((target, res), ref)
+                    for key in times:
+                        kept[key] = min(kept[key], ref[key])
     for target, res, batch in cases:
-        ours = _run_case("ours", target, res, batch, args)
-        if ours is None:
+        if (target, res, batch) not in best:
             continue
-        ref = None
-        if with_deodr:
-            key = (target, res)
-            if (
-                key not in deodr_rows
-            ):  # DEODR renders one view at a time: per-frame cost is batch-free
-                deodr_rows[key] = _run_case("deodr", target, res, min(batch, 4), args) or {}
-            ref = deodr_rows[key] or None
-        row = dict(ours)
+        row = dict(best[target, res, batch])
+        ref = best_deodr.get((target, res))
         if ref:
             row["deodr_forward_ms_per_frame"] = ref["forward_ms_per_frame"]
             row["deodr_forward_backward_ms_per_frame"] = ref["forward_backward_ms_per_frame"]
@@ -342,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
                 "cull_backfaces": args.cull_backfaces,
                 "stat": args.stat,
                 "repeats": args.repeats,
+                "rounds": args.rounds,
                 "cases": rows,
             },
         )
