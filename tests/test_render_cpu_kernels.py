@@ -102,6 +102,13 @@ def test_silhouette_mask_keeps_every_pair_of_the_full_scan():
     bumpy = v * (1.0 + 0.15 * torch.rand(v.shape[0], 1, generator=g))
     cams = Cameras.orbit(torch.tensor([5.0, 40.0]), torch.tensor([0.0, 200.0]), 2.3, 40.0, (90, 70))
     scenes = list(_scenes()) + [("bumpy", cams.transform_points(bumpy.expand(2, -1, -1)), f, cams)]
+    # a triangle with a corner far off screen (x/w = 1e25, as just in front of the eye plane;
+    # past the int64 range in pixels): its two long edges cross the image nearly flat
+    wedge = torch.tensor(
+        [[[-0.5, -0.3, 0.0, 1.0], [-0.4, 0.5, 0.0, 1.0], [1e25, 0.1e25, 0.0, 1e0]]],
+        dtype=torch.float64,
+    )
+    scenes.append(("far-corner", wedge, torch.tensor([[0, 1, 2]]), scenes[1][3][:1]))
     for name, pos, faces, cams in scenes:
         res = cams.resolution
         frags = rasterize(pos, faces, res, near=cams.near, far=cams.far, backend="numba")
@@ -328,6 +335,34 @@ def test_one_pass_render_equals_the_torch_path_without_antialiasing_and_culled(a
         torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
     fractional = ((results["numba"][1] % 1) != 0).sum()
     assert (fractional > 0) == antialias
+
+
+@pytest.mark.parametrize("with_colors", [True, False])
+def test_one_pass_backward_of_faces_spanning_many_rows_equals_the_torch_path(with_colors):
+    """Large faces (an icosahedron refined once, 80 faces over 64² pixels: each face shows in
+    runs on many rows, whose sums the backward gathers per face before it scatters to the
+    corners) with vertex colors or the constant gray, against the PyTorch path."""
+    v, f = icosphere(1, 0.8)
+    cams = Cameras.orbit(
+        torch.tensor([20.0, -35.0]), torch.tensor([15.0, 230.0]), 2.3, 45.0, (64, 60)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(12)
+    colors = torch.rand(v.shape[0], 3, dtype=torch.float64, generator=g)
+
+    def make_inputs():
+        inputs = {"vertices": v.double().clone().requires_grad_(True)}
+        if with_colors:
+            inputs["vertex_colors"] = colors.clone().requires_grad_(True)
+        return inputs
+
+    results = _render_both(make_inputs, faces=f, cameras=cams, shading="lambert")
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    from textmesh4d.render import render
+
+    face_id = render(v, f, cams.to(dtype=torch.float32)).face_id
+    rows_per_face = [int((face_id[0] == k).any(dim=1).sum()) for k in face_id[0].unique() if k >= 0]
+    assert max(rows_per_face) >= 10  # the faces do span many rows
 
 
 def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():

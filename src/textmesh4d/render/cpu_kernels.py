@@ -639,6 +639,10 @@ def _face_orientation(proj, cw, v, faces, orient, front):
 # pixels farther than this (in pixels, beyond one) from every silhouette edge are not
 # scanned for pairs: well above the rounding of the walk's crossings
 MARK_MARGIN = 0.05
+# edges with an end farther than this from the image origin (in pixels) mark their whole
+# box: the rounding of the walk's crossings grows with the coordinates (float32: about
+# 6e-8 of them, so the margin holds to about 1e5 pixels)
+FAR_EDGE = 1e5
 
 
 @njit(cache=True, inline="always")
@@ -656,7 +660,8 @@ def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
     whose neighbor across it is missing, not in front, or winds the other way (orient, front
     of :func:`_face_orientation`) — the only edges where :func:`_view_pairs`' walk leaves the
     surface. A pair's segment crosses such an edge within one pixel of both its centers, so
-    the pairs of unmarked pixels blend nothing.
+    the pairs of unmarked pixels blend nothing. Edges with an end past :data:`FAR_EDGE` mark
+    their whole box (clipped to the image).
     """
     h = mask.shape[0]
     reach = 1.0 + MARK_MARGIN
@@ -676,18 +681,23 @@ def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
                 continue  # its walks meet NaN and end without a pair
             if ay > by:
                 ax, ay, bx, by = bx, by, ax, ay
-            r_lo = max(_ceil(ay - reach - 0.5), 0)
-            r_hi = min(_floor(by + reach - 0.5), h - 1)
+            far = max(max(abs(ax), abs(bx)), max(abs(ay), abs(by))) > FAR_EDGE
+            # clamped before rounding: an edge to a vertex far off screen (a corner near the
+            # eye plane) has coordinates past the integers'
+            r_lo = max(_ceil(max(ay - reach - 0.5, -1.0)), 0)
+            r_hi = min(_floor(min(by + reach - 0.5, float(h))), h - 1)
             for r in range(r_lo, r_hi + 1):
                 # the edge's x over the rows y ∈ [center − reach, center + reach] ∩ [ay, by]
                 y0 = max(r + 0.5 - reach, ay)
                 y1 = min(r + 0.5 + reach, by)
-                if by - ay > 1e-6 * (abs(ay) + abs(by) + 1.0):
+                if far or by - ay <= 1e-6 * (abs(ay) + abs(by) + 1.0):
+                    x0, x1 = ax, bx  # far or flat: the whole edge's columns
+                else:
                     slope = (bx - ax) / (by - ay)
                     x0, x1 = ax + (y0 - ay) * slope, ax + (y1 - ay) * slope
-                else:  # flat: the whole edge
-                    x0, x1 = ax, bx
-                _mark_row_span(mask, r, min(x0, x1) - reach, max(x0, x1) + reach, w)
+                x_lo = max(min(x0, x1) - reach, -1.0)
+                x_hi = min(max(x0, x1) + reach, float(w) + 1.0)
+                _mark_row_span(mask, r, x_lo, x_hi, w)
 
 
 @njit(cache=True)
