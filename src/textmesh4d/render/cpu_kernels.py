@@ -1896,31 +1896,25 @@ FACE_SUMS = 21
 
 
 @njit(cache=True, inline="always")
+def _fold_quantity(sums, f, j, s_q, t_q, dc, dr):
+    """Add to face f's sums of quantity j (Σ q, Σ Δc·q, Σ Δr·q) those of a run dc columns and
+    dr rows from the face's reference pixel, from the run's Σ q = s_q and Σ t·q = t_q
+    (Σ Δc·q = dc·Σ q + Σ t·q, Σ Δr·q = dr·Σ q)."""
+    sums[f, 3 * j] += s_q
+    sums[f, 3 * j + 1] += dc * s_q + t_q
+    sums[f, 3 * j + 2] += dr * s_q
+
+
+@njit(cache=True, inline="always")
 def _fold_run(sums, f, acc, dc, dr):
-    """Add a run's sums acc (14, :func:`_run_sums`) to face f's row of sums (F, FACE_SUMS); the
-    run starts dc columns and dr rows from the face's reference pixel. Σ Δc·q over the run is
-    dc·Σ q + Σ t·q, Σ Δr·q is dr·Σ q."""
-    sums[f, 0] += acc[0]
-    sums[f, 1] += dc * acc[0] + acc[3]
-    sums[f, 2] += dr * acc[0]
-    sums[f, 3] += acc[1]
-    sums[f, 4] += dc * acc[1] + acc[4]
-    sums[f, 5] += dr * acc[1]
-    sums[f, 6] += acc[2]
-    sums[f, 7] += dc * acc[2] + acc[5]
-    sums[f, 8] += dr * acc[2]
-    sums[f, 9] += acc[6]
-    sums[f, 10] += dc * acc[6] + acc[9]
-    sums[f, 11] += dr * acc[6]
-    sums[f, 12] += acc[7]
-    sums[f, 13] += dc * acc[7] + acc[10]
-    sums[f, 14] += dr * acc[7]
-    sums[f, 15] += acc[8]
-    sums[f, 16] += dc * acc[8] + acc[11]
-    sums[f, 17] += dr * acc[8]
-    sums[f, 18] += acc[12]
-    sums[f, 19] += dc * acc[12] + acc[13]
-    sums[f, 20] += dr * acc[12]
+    """Add a run's sums acc (14, :func:`_run_sums`) to face f's row of sums (F, FACE_SUMS)."""
+    _fold_quantity(sums, f, 0, acc[0], acc[3], dc, dr)  # the normal's gradient
+    _fold_quantity(sums, f, 1, acc[1], acc[4], dc, dr)
+    _fold_quantity(sums, f, 2, acc[2], acc[5], dc, dr)
+    _fold_quantity(sums, f, 3, acc[6], acc[9], dc, dr)  # the albedo's or uv's
+    _fold_quantity(sums, f, 4, acc[7], acc[10], dc, dr)
+    _fold_quantity(sums, f, 5, acc[8], acc[11], dc, dr)
+    _fold_quantity(sums, f, 6, acc[12], acc[13], dc, dr)  # the mean's
 
 
 @njit(cache=True, inline="always")
