@@ -60,6 +60,8 @@ import torch
 from numba import njit
 from torch import Tensor
 
+from . import buffers
+
 ROWS_PER_BAND = 8
 """Image rows per rasterization task (a task owns its rows: tasks are independent)."""
 
@@ -2231,9 +2233,10 @@ class RenderPass(torch.autograd.Function):
             for t in (hv, normals, colors, points, eye, light, texels, uvs, tex_size)
         ]
         index = [t.contiguous() for t in (faces, topology, uv_faces, levels)]
-        rgb = tables[0].new_empty((b * h * w, 3))
-        alpha = tables[0].new_empty(b * h * w)
-        face_id = torch.empty((b, h, w), dtype=torch.int32)
+        # fresh images of a batch are large: on huge pages they fault 512× less often
+        rgb = buffers.empty((b * h * w, 3), dt)
+        alpha = buffers.empty((b * h * w,), dt)
+        face_id = buffers.empty((b, h, w), torch.int32)
         res = np.array([h, w], dtype=np.int64)
         hv_n, normals_n, colors_n, points_n, eye_n, light_n, texels_n, uvs_n, size_n = (
             t.numpy() for t in tables
