@@ -1131,13 +1131,14 @@ def _screen_derivatives(hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2):
     r0, r1, r2 = w1 * x2 - w2 * x1, w2 * x0 - w0 * x2, w0 * x1 - w1 * x0
     s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
     sc, sr = c0 + c1 + c2, r0 + r1 + r2
+    inv = type(s)(1.0) / s  # one division, not six
     return (
-        (c0 - b0 * sc) / s,
-        (c1 - b1 * sc) / s,
-        (c2 - b2 * sc) / s,
-        (r0 - b0 * sr) / s,
-        (r1 - b1 * sr) / s,
-        (r2 - b2 * sr) / s,
+        (c0 - b0 * sc) * inv,
+        (c1 - b1 * sc) * inv,
+        (c2 - b2 * sc) * inv,
+        (r0 - b0 * sr) * inv,
+        (r1 - b1 * sr) * inv,
+        (r2 - b2 * sr) * inv,
     )
 
 
@@ -1150,122 +1151,144 @@ def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
     )
 
 
-@njit(cache=True, inline="always")
-def _bilinear(texels, levels, lv, tv, u, v):
-    """Bilinear lookup at (u, v) in level lv of texture view tv (wrap: repeat), as
-    ``rasterizer.texture``: (r, g, b, fx, fy, the four texel rows (x0,y0), (x1,y0),
-    (x0,y1), (x1,y1), level width, level height). texels (R,3), levels (L,3) from
-    ``rasterizer.mip_levels``."""
-    offset, lh, lw = levels[lv, 0], levels[lv, 1], levels[lv, 2]
-    dt = type(u)
-    x = u * dt(lw) - dt(0.5)
-    y = (dt(1.0) - v) * dt(lh) - dt(0.5)
-    xf, yf = math.floor(x), math.floor(y)  # int64
-    fx, fy = x - dt(xf), y - dt(yf)  # stays in u's dtype
-    xa, ya = int(xf) % lw, int(yf) % lh
-    xb, yb = (xa + 1) % lw, (ya + 1) % lh
-    base = offset + tv * lh * lw
-    q00, q10 = base + ya * lw + xa, base + ya * lw + xb
-    q01, q11 = base + yb * lw + xa, base + yb * lw + xb
-    gx, gy = dt(1.0) - fx, dt(1.0) - fy
-    out0 = (texels[q00, 0] * gx + texels[q10, 0] * fx) * gy + (
-        texels[q01, 0] * gx + texels[q11, 0] * fx
-    ) * fy
-    out1 = (texels[q00, 1] * gx + texels[q10, 1] * fx) * gy + (
-        texels[q01, 1] * gx + texels[q11, 1] * fx
-    ) * fy
-    out2 = (texels[q00, 2] * gx + texels[q10, 2] * fx) * gy + (
-        texels[q01, 2] * gx + texels[q11, 2] * fx
-    ) * fy
-    return out0, out1, out2, fx, fy, q00, q10, q01, q11, lw, lh
+# The texture helpers either take arrays and have no branches (see the note above
+# :func:`_lerp`), or take only scalars: the kernels call them in turn, per pixel,
+#
+#     tu, tw, udc, vdc, udr, vdr = _texture_uv_at(...)       # uv and its screen derivatives
+#     lo, hi, frac = _mip_choice(...)                          # levels and weight
+#     base, lw, lh = _texture_level(levels, lo, t_view)        # (and for hi)
+#     fp_lo = _texel_footprint(base, lw, lh, tu, tw)           # (and for hi)
+#     ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+#
+# A texture without mip levels makes the second lookup with weight zero rather than a
+# branch. (A helper that takes arrays and branches, even in what it inlines, keeps
+# reference counts on its arrays: an atomic increment and decrement per array and pixel,
+# which made a textured render four times as slow as one with vertex colors.)
 
 
 @njit(cache=True, inline="always")
-def _mip_choice(levels, wt, ht, udc, vdc, udr, vdr):
-    """(lower level, weight of the upper one) of the trilinear lookup, as ``rasterizer.texture``:
-    level log2 of the larger screen footprint in level-0 texels, clamped to the pyramid."""
-    n_levels = levels.shape[0]
-    fp = max(
-        math.sqrt((udc * wt) ** 2 + (vdc * ht) ** 2), math.sqrt((udr * wt) ** 2 + (vdr * ht) ** 2)
+def _texture_uv_at(hv, uvs, uv_faces, f, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2):
+    """The texture coordinates (u, v) of a fragment of face f and their derivatives per
+    pixel step right (u, v) and down (u, v), as ``rasterizer.texture`` with the screen
+    derivatives (corners a, b, k of view v; shifted coordinates x, y; barycentrics b)."""
+    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
+    tu, tw = _uv_lerp(uvs, c0, c1, c2, b0, b1, b2)
+    d0c, d1c, d2c, d0r, d1r, d2r = _screen_derivatives(
+        hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2
     )
+    udc, vdc = _uv_lerp(uvs, c0, c1, c2, d0c, d1c, d2c)
+    udr, vdr = _uv_lerp(uvs, c0, c1, c2, d0r, d1r, d2r)
+    return tu, tw, udc, vdc, udr, vdr
+
+
+@njit(cache=True, inline="always")
+def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
+    """(lower level, upper level, weight of the upper one) of the trilinear lookup, as
+    ``rasterizer.texture``: level log2 of the larger screen footprint in level-0 texels
+    (wt × ht), clamped to the pyramid of n_levels; (0, 0, 0) for a single level."""
     dt = type(udc)
+    if n_levels < 2:
+        return 0, 0, dt(0.0)
+    # products, not ** 2: numba calls pow() for a float power
+    xc, yc, xr, yr = udc * wt, vdc * ht, udr * wt, vdr * ht
+    fp = max(math.sqrt(xc * xc + yc * yc), math.sqrt(xr * xr + yr * yr))
     # math.log2 returns float64: cast back, or everything downstream of the albedo (and the
     # kernels' sums) would be promoted to float64 in a float32 render
     lod = dt(min(max(math.log2(max(fp, dt(1e-12))), 0.0), n_levels - 1.0))
-    lo = min(int(math.floor(lod)), n_levels - 2)
-    return lo, lod - dt(lo)
+    lo = min(_floor(lod), n_levels - 2)
+    return lo, lo + 1, lod - dt(lo)
 
 
 @njit(cache=True, inline="always")
-def _bilinear_backward(texels, grad_texels, q00, q10, q01, q11, fx, fy, wgt, ga0, ga1, ga2):
-    """Scatter the albedo gradient ga (weight wgt of this level) into grad_texels and return
-    its gradient w.r.t. fx and fy."""
+def _texture_level(levels, lv, tv):
+    """(first texel row, width, height) of level lv of texture view tv (levels (L,3) of
+    ``rasterizer.mip_levels``: offset, height, width)."""
+    offset, lh, lw = levels[lv, 0], levels[lv, 1], levels[lv, 2]
+    return offset + tv * lh * lw, lw, lh
+
+
+@njit(cache=True, inline="always")
+def _texel_footprint(base, lw, lh, u, v):
+    """The bilinear footprint of (u, v) in a level of lw × lh texels from texel row base
+    (wrap: repeat), as ``rasterizer.texture``: (fx, fy, the texel rows at (x0,y0), (x1,y0),
+    (x0,y1), (x1,y1), lw, lh)."""
+    dt = type(u)
+    x = u * dt(lw) - dt(0.5)
+    y = (dt(1.0) - v) * dt(lh) - dt(0.5)
+    xf, yf = _floor(x), _floor(y)
+    fx, fy = x - dt(xf), y - dt(yf)  # stays in u's dtype
+    # Python's % without an integer division for the coordinates inside the texture (nearly
+    # all of them; a division costs as much as the rest of a lookup)
+    xa = xf if xf >= 0 and xf < lw else xf % lw
+    ya = yf if yf >= 0 and yf < lh else yf % lh
+    xb = xa + 1 if xa + 1 < lw else 0
+    yb = ya + 1 if ya + 1 < lh else 0
+    q00, q10 = base + ya * lw + xa, base + ya * lw + xb
+    q01, q11 = base + yb * lw + xa, base + yb * lw + xb
+    return fx, fy, q00, q10, q01, q11, lw, lh
+
+
+@njit(cache=True, inline="always")
+def _bilinear_channel(texels, fp, ch):
+    """Channel ch of the bilinear lookup of footprint fp (:func:`_texel_footprint`)."""
+    fx, fy, q00, q10, q01, q11 = fp[0], fp[1], fp[2], fp[3], fp[4], fp[5]
     gx, gy = type(fx)(1.0) - fx, type(fx)(1.0) - fy
-    g_fx = type(fx)(0.0)
-    g_fy = type(fx)(0.0)
-    for ch in range(3):
-        g = wgt * (ga0 if ch == 0 else (ga1 if ch == 1 else ga2))
-        t00, t10, t01, t11 = texels[q00, ch], texels[q10, ch], texels[q01, ch], texels[q11, ch]
-        grad_texels[q00, ch] += g * gx * gy
-        grad_texels[q10, ch] += g * fx * gy
-        grad_texels[q01, ch] += g * gx * fy
-        grad_texels[q11, ch] += g * fx * fy
-        g_fx += g * ((t10 - t00) * gy + (t11 - t01) * fy)
-        g_fy += g * ((t01 * gx + t11 * fx) - (t00 * gx + t10 * fx))
-    return g_fx, g_fy
+    return (texels[q00, ch] * gx + texels[q10, ch] * fx) * gy + (
+        texels[q01, ch] * gx + texels[q11, ch] * fx
+    ) * fy
 
 
 @njit(cache=True, inline="always")
-def _texture_albedo_at(
-    hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-    x0, x1, x2, y0, y1, y2, b0, b1, b2,
-):  # fmt: skip
-    """Albedo (3) of a fragment from the texture (trilinear when levels has more than one
-    row, as ``rasterizer.texture`` with the screen derivatives), and what its backward needs:
-    (u, v, lower level, weight of the upper one)."""
-    c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
-    tu, tw = _uv_lerp(uvs, c0, c1, c2, b0, b1, b2)
-    lo, frac = 0, type(tu)(0.0)
-    if levels.shape[0] > 1:
-        d0c, d1c, d2c, d0r, d1r, d2r = _screen_derivatives(
-            hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2
-        )
-        udc, vdc = _uv_lerp(uvs, c0, c1, c2, d0c, d1c, d2c)
-        udr, vdr = _uv_lerp(uvs, c0, c1, c2, d0r, d1r, d2r)
-        lo, frac = _mip_choice(levels, tex_size[0], tex_size[1], udc, vdc, udr, vdr)
-    r0, g0, bl0 = _bilinear(texels, levels, lo, t_view, tu, tw)[:3]
-    if levels.shape[0] == 1:
-        return r0, g0, bl0, tu, tw, lo, frac
-    r1, g1, bl1 = _bilinear(texels, levels, lo + 1, t_view, tu, tw)[:3]
-    one = type(tu)(1.0)
+def _trilinear(texels, fp_lo, fp_hi, frac):
+    """The albedo (3) of the lookups of footprints fp_lo and fp_hi (:func:`_texel_footprint`)
+    weighted 1 − frac and frac."""
+    one = type(frac)(1.0)
     return (
-        r0 * (one - frac) + r1 * frac,
-        g0 * (one - frac) + g1 * frac,
-        bl0 * (one - frac) + bl1 * frac,
-        tu,
-        tw,
-        lo,
-        frac,
+        _bilinear_channel(texels, fp_lo, 0) * (one - frac)
+        + _bilinear_channel(texels, fp_hi, 0) * frac,
+        _bilinear_channel(texels, fp_lo, 1) * (one - frac)
+        + _bilinear_channel(texels, fp_hi, 1) * frac,
+        _bilinear_channel(texels, fp_lo, 2) * (one - frac)
+        + _bilinear_channel(texels, fp_hi, 2) * frac,
     )
 
 
 @njit(cache=True, inline="always")
-def _texture_backward_at(texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2):
-    """Scatter the albedo gradient into grad_texels; return the gradient w.r.t. (u, v)."""
-    one = type(tu)(1.0)
-    g_u = g_v = type(tu)(0.0)
-    n_used = 1 if levels.shape[0] == 1 else 2
-    for step in range(n_used):
-        wgt = one if n_used == 1 else (one - frac if step == 0 else frac)
-        _, _, _, fx, fy, q00, q10, q01, q11, lw, lh = _bilinear(
-            texels, levels, lo + step, t_view, tu, tw
-        )
-        g_fx, g_fy = _bilinear_backward(
-            texels, grad_texels, q00, q10, q01, q11, fx, fy, wgt, ga0, ga1, ga2
-        )
-        g_u += g_fx * type(tu)(lw)
-        g_v -= g_fy * type(tu)(lh)
-    return g_u, g_v
+def _bilinear_channel_backward(texels, grad_texels, fp, g, ch):
+    """Scatter g, the gradient of channel ch of footprint fp's lookup, into grad_texels:
+    (∂/∂fx, ∂/∂fy)."""
+    fx, fy, q00, q10, q01, q11 = fp[0], fp[1], fp[2], fp[3], fp[4], fp[5]
+    gx, gy = type(fx)(1.0) - fx, type(fx)(1.0) - fy
+    t00, t10, t01, t11 = texels[q00, ch], texels[q10, ch], texels[q01, ch], texels[q11, ch]
+    grad_texels[q00, ch] += g * gx * gy
+    grad_texels[q10, ch] += g * fx * gy
+    grad_texels[q01, ch] += g * gx * fy
+    grad_texels[q11, ch] += g * fx * fy
+    return (
+        g * ((t10 - t00) * gy + (t11 - t01) * fy),
+        g * ((t01 * gx + t11 * fx) - (t00 * gx + t10 * fx)),
+    )
+
+
+@njit(cache=True, inline="always")
+def _bilinear_backward(texels, grad_texels, fp, wgt, ga0, ga1, ga2):
+    """Scatter the albedo gradient ga (3) of footprint fp's lookup (weight wgt) into
+    grad_texels; return its gradient w.r.t. (u, v)."""
+    fx0, fy0 = _bilinear_channel_backward(texels, grad_texels, fp, wgt * ga0, 0)
+    fx1, fy1 = _bilinear_channel_backward(texels, grad_texels, fp, wgt * ga1, 1)
+    fx2, fy2 = _bilinear_channel_backward(texels, grad_texels, fp, wgt * ga2, 2)
+    dt = type(wgt)
+    # x = u·lw − ½ and y = (1 − v)·lh − ½
+    return (fx0 + fx1 + fx2) * dt(fp[6]), -(fy0 + fy1 + fy2) * dt(fp[7])
+
+
+@njit(cache=True, inline="always")
+def _trilinear_backward(texels, grad_texels, fp_lo, fp_hi, frac, ga0, ga1, ga2):
+    """Backward of :func:`_trilinear` for the albedo gradient ga (3): scatter into
+    grad_texels, return the gradient w.r.t. (u, v)."""
+    gu0, gv0 = _bilinear_backward(texels, grad_texels, fp_lo, type(frac)(1.0) - frac, ga0, ga1, ga2)
+    gu1, gv1 = _bilinear_backward(texels, grad_texels, fp_hi, frac, ga0, ga1, ga2)
+    return gu0 + gu1, gv0 + gv1
 
 
 @njit(cache=True)
@@ -1694,6 +1717,7 @@ def _shade_band(
     h, w = face_id.shape[1], face_id.shape[2]
     dt = hv.dtype.type
     buf = np.empty((4, SHADE_LANES), hv.dtype)  # depth and color of a chunk of a run
+    n_levels, tex_w, tex_h = levels.shape[0], tex_size[0], tex_size[1]
     has_colors = colors.shape[0] > 0
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
@@ -1727,10 +1751,16 @@ def _shade_band(
                     )
                     face_id[v, r, cc] = f
                     depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
-                    ar, ag, ab, _, _, _, _ = _texture_albedo_at(
-                        hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-                        x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
+                    tu, tw, udc, vdc, udr, vdr = _texture_uv_at(
+                        hv, uvs, uv_faces, f, v, a, b, k, x0 - t * wa, x1 - t * wb,
+                        x2 - t * wk, y0, y1, y2, b0, b1, b2,
                     )  # fmt: skip
+                    lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
+                    base, lw, lh = _texture_level(levels, lo, t_view)
+                    fp_lo = _texel_footprint(base, lw, lh, tu, tw)
+                    base, lw, lh = _texture_level(levels, hi, t_view)
+                    fp_hi = _texel_footprint(base, lw, lh, tu, tw)
+                    ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     p = (v * h + r) * w + cc
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
@@ -2006,6 +2036,7 @@ def _render_backward(
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     gbuf = np.empty((3, GRAD_LANES), hv.dtype)  # the image gradients of a chunk of a run
     n_tex_views = _texture_views(texels, levels)
+    n_levels, tex_w, tex_h = levels.shape[0], tex_size[0], tex_size[1]
     proj, _ = _project(hv)
     flat_proj = proj.reshape((-1, 2))
     # silhouettes first: the blend's gradient w.r.t. the edge ends, and w.r.t. the
@@ -2106,16 +2137,22 @@ def _render_backward(
                         inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
                             t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
                         )
-                        ar, ag, ab, tu, tw, lo, frac = _texture_albedo_at(
-                            hv, uvs, uv_faces, texels, levels, tex_size, t_view, f, v, a, b, k,
-                            x0 - t * wa, x1 - t * wb, x2 - t * wk, y0, y1, y2, b0, b1, b2,
+                        tu, tw, udc, vdc, udr, vdr = _texture_uv_at(
+                            hv, uvs, uv_faces, f, v, a, b, k, x0 - t * wa, x1 - t * wb,
+                            x2 - t * wk, y0, y1, y2, b0, b1, b2,
                         )  # fmt: skip
+                        lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
+                        base, lw, lh = _texture_level(levels, lo, t_view)
+                        fp_lo = _texel_footprint(base, lw, lh, tu, tw)
+                        base, lw, lh = _texture_level(levels, hi, t_view)
+                        fp_hi = _texel_footprint(base, lw, lh, tu, tw)
+                        ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
                         gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                             mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag,
                             ab, g0, g1, g2, zero, zero, zero,
                         )  # fmt: skip
-                        gu, gv = _texture_backward_at(
-                            texels, grad_texels, levels, t_view, tu, tw, lo, frac, ga0, ga1, ga2
+                        gu, gv = _trilinear_backward(
+                            texels, grad_texels, fp_lo, fp_hi, frac, ga0, ga1, ga2
                         )
                         glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
                         mean = gx * x + gy * y + gz * z + gu * tu + gv * tw
