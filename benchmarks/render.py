@@ -27,6 +27,8 @@ whose neighbours steal time in bursts, the fastest run is the stable statistic.
     python benchmarks/render.py --device cuda    # CUDA, when present
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
     python benchmarks/render.py --cull-backfaces # ours without faces seen from behind, as DEODR
+    python benchmarks/render.py --texture 256    # ours textured (mip-mapped 256² texture, gradients
+                                                 # w.r.t. vertices and texels); no DEODR column
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ def _worker(
     device: str,
     backend: str = "auto",
     cull: bool = False,
+    texture: int = 0,
 ) -> dict:
     import torch
 
@@ -108,10 +111,20 @@ def _worker(
         from textmesh4d.render import render
 
         options = {"shading": "lambert", "cull_backfaces": cull, "backend": backend}
+        tex = None
+        if texture:
+            # per-vertex uvs of the sphere's xy (no seam); one texture for all views
+            uvs = (vertices[:, :2] * 0.5 + 0.5).clamp(0.0, 1.0)
+            tex = torch.rand(1, texture, texture, 3, generator=torch.Generator().manual_seed(2))
+            tex = tex.to(device)
+            options["uvs"] = uvs
 
         def forward():
             with torch.no_grad():
-                render(vertices, faces, cams, vertex_colors=colors, **options)
+                if tex is None:
+                    render(vertices, faces, cams, vertex_colors=colors, **options)
+                else:
+                    render(vertices, faces, cams, texture=tex, **options)
 
         grad = torch.rand(
             batch, resolution, resolution, 3, generator=torch.Generator().manual_seed(1)
@@ -119,8 +132,12 @@ def _worker(
 
         def forward_backward():
             v = vertices.clone().requires_grad_(True)
-            c = colors.clone().requires_grad_(True)
-            out = render(v, faces, cams, vertex_colors=c, **options)
+            if tex is None:
+                c = colors.clone().requires_grad_(True)
+                out = render(v, faces, cams, vertex_colors=c, **options)
+            else:
+                t = tex.clone().requires_grad_(True)
+                out = render(v, faces, cams, texture=t, **options)
             out.rgb.backward(grad)
 
         sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
@@ -176,6 +193,7 @@ def _worker(
         "device": device,
         "backend": backend if method == "ours" else "deodr",
         "cull_backfaces": cull if method == "ours" else True,
+        "texture": texture if method == "ours" else 0,
         "peak_mib": peak,
     }
 
@@ -192,6 +210,7 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
     ]
     cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
     cmd += ["--backend", args.backend] + (["--cull-backfaces"] if args.cull_backfaces else [])
+    cmd += ["--texture", str(args.texture)]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -257,6 +276,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="our renderer skips faces seen from behind, as DEODR does by default",
     )
+    parser.add_argument(
+        "--texture",
+        type=int,
+        default=0,
+        metavar="N",
+        help="ours with a random N×N texture (mip-mapped; gradients w.r.t. vertices and "
+        "texels) instead of vertex colors; DEODR is then not run (no texture gradients)",
+    )
     parser.add_argument("--no-deodr", action="store_true", help="skip DEODR even when installed")
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -276,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.device,
                     args.backend,
                     args.cull_backfaces,
+                    args.texture,
                 )
             )
         )
@@ -290,8 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if not cases:
         parser.error("no case of the table matches --faces/--resolutions/--batches")
-    with_deodr = _deodr_available() and not args.no_deodr
-    if not with_deodr:
+    with_deodr = _deodr_available() and not args.no_deodr and not args.texture
+    if args.texture:
+        print(
+            "--texture: timing our renderer only (DEODR has no texture gradients)", file=sys.stderr
+        )
+    elif not with_deodr:
         print(
             "DEODR is not importable (pip install deodr): timing our renderer only", file=sys.stderr
         )
@@ -303,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"renderer benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.threads} thread(s), device {args.device}, backend {args.backend}, "
           f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}, "
+          f"{f'{args.texture}² texture' if args.texture else 'vertex colors'}, "
           f"{args.stat} of {args.repeats} runs, best of {args.rounds} round(s)")  # fmt: skip
     print(header)
     print("-" * len(header))
@@ -360,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
                 "device": args.device,
                 "backend": args.backend,
                 "cull_backfaces": args.cull_backfaces,
+                "texture": args.texture,
                 "stat": args.stat,
                 "repeats": args.repeats,
                 "rounds": args.rounds,
