@@ -399,3 +399,35 @@ def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():
     scale = torch.tensor([48.0, 64.0], dtype=torch.float64)
     lod = torch.log2(torch.maximum((uv_dc * scale).norm(dim=-1), (uv_dr * scale).norm(dim=-1)))
     assert ((lod > 1.2) & (lod % 1 > 0.1) & (lod % 1 < 0.9)).float().mean() > 0.5
+
+
+def test_one_pass_render_of_a_single_texel_texture_equals_the_torch_path():
+    """A 1×1 texture has a single mip level: the one-pass kernels then make the second
+    lookup with weight zero instead of branching. Images and gradients w.r.t. vertices and
+    the texel equal the PyTorch path's (uvs in [-0.5, 1.5]: every coordinate wraps onto
+    the one texel), and every fully covered pixel shows the texel (unlit albedo)."""
+    v, f = uv_sphere(9, 16, radius=0.7)
+    cams = Cameras.orbit(
+        torch.tensor([15.0, -25.0]), torch.tensor([40.0, 210.0]), 2.4, 45.0, (17, 19)
+    ).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(5)
+    uvs = torch.rand(v.shape[0], 2, dtype=torch.float64, generator=g) * 2.0 - 0.5
+    tex = torch.rand(1, 1, 3, dtype=torch.float64, generator=g)
+
+    def make_inputs():
+        return {
+            "vertices": v.double().clone().requires_grad_(True),
+            "uvs": uvs,
+            "texture": tex.clone().requires_grad_(True),
+        }
+
+    results = _render_both(make_inputs, faces=f, cameras=cams, shading="albedo")
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    # unlit albedo of a single texel: every covered pixel shows it
+    rgb, alpha = results["numba"][0], results["numba"][1]
+    inside = (alpha[..., 0] == 1).unsqueeze(-1).expand_as(rgb)
+    assert inside.any()
+    torch.testing.assert_close(
+        rgb[inside].reshape(-1, 3), tex.reshape(1, 3).expand(int(inside[..., 0].sum()), 3)
+    )
