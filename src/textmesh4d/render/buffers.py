@@ -1,10 +1,10 @@
 """Large CPU output tensors on transparent huge pages (Linux).
 
 A batch of rendered images is large: rgb, alpha and face ids of 16 views at 512² are 84 MB.
-glibc serves allocations above 32 MB from fresh anonymous memory on every call, and each
-of its 4 KiB pages then costs a page fault at first write. On a virtual machine a fault
-takes about 1–2 µs: about 20 ms per such call, a quarter of the render's own time at
-10k faces. Memory advised for transparent huge pages (``MADV_HUGEPAGE``) faults once per
+glibc gives blocks this large back to the system when they are freed, so every call gets
+fresh anonymous memory, and each of its 4 KiB pages costs a page fault at first write. On
+a virtual machine a fault takes about 1–2 µs: 20–35 ms per such call, more than a quarter
+of the render's own time at 10k faces. Memory advised for transparent huge pages (``MADV_HUGEPAGE``) faults once per
 2 MiB instead.
 
 :func:`empty` allocates such a tensor when it is at least :data:`HUGE_PAGE_MIN_BYTES`, the
@@ -29,9 +29,8 @@ HUGE_PAGE_BYTES = 2 * 2**20
 """Size of a transparent huge page on x86-64 and arm64 with 4 KiB base pages."""
 
 HUGE_PAGE_MIN_BYTES = 8 * 2**20
-"""Tensors smaller than this come from ``torch.empty``: below glibc's largest mmap
-threshold (32 MB) freed memory is reused without faults, and a huge page half used wastes
-more than it saves."""
+"""Tensors smaller than this come from ``torch.empty``: a few MiB save few faults, and the
+mapping's alignment slack and a partly used huge page cost memory."""
 
 _TORCH_TO_NUMPY = {
     torch.float32: np.float32,
