@@ -1156,14 +1156,17 @@ def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
 #
 #     tu, tw, udc, vdc, udr, vdr = _texture_uv_at(...)       # uv and its screen derivatives
 #     lo, hi, frac = _mip_choice(...)                          # levels and weight
-#     base, lw, lh = _texture_level(levels, lo, t_view)        # (and for hi)
-#     fp_lo = _texel_footprint(base, lw, lh, tu, tw)           # (and for hi)
+#     lh, lw = levels[lo, 1], levels[lo, 2]                    # (and for hi)
+#     fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
 #     ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
 #
 # A texture without mip levels makes the second lookup with weight zero rather than a
 # branch. (A helper that takes arrays and branches, even in what it inlines, keeps
 # reference counts on its arrays: an atomic increment and decrement per array and pixel,
-# which made a textured render four times as slow as one with vertex colors.)
+# which made a textured render four times as slow as one with vertex colors. The level
+# records are read in the kernels' bodies: a branch-free helper reading them right after
+# the mip choice's branches still kept its count, the compiler having moved the increment
+# into the branches.)
 
 
 @njit(cache=True, inline="always")
@@ -1197,14 +1200,6 @@ def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
     lod = dt(min(max(math.log2(max(fp, dt(1e-12))), 0.0), n_levels - 1.0))
     lo = min(_floor(lod), n_levels - 2)
     return lo, lo + 1, lod - dt(lo)
-
-
-@njit(cache=True, inline="always")
-def _texture_level(levels, lv, tv):
-    """(first texel row, width, height) of level lv of texture view tv (levels (L,3) of
-    ``rasterizer.mip_levels``: offset, height, width)."""
-    offset, lh, lw = levels[lv, 0], levels[lv, 1], levels[lv, 2]
-    return offset + tv * lh * lw, lw, lh
 
 
 @njit(cache=True, inline="always")
@@ -1756,10 +1751,12 @@ def _shade_band(
                         x2 - t * wk, y0, y1, y2, b0, b1, b2,
                     )  # fmt: skip
                     lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
-                    base, lw, lh = _texture_level(levels, lo, t_view)
-                    fp_lo = _texel_footprint(base, lw, lh, tu, tw)
-                    base, lw, lh = _texture_level(levels, hi, t_view)
-                    fp_hi = _texel_footprint(base, lw, lh, tu, tw)
+                    # the levels' records read here, not in a helper (see the note above
+                    # :func:`_texture_uv_at`)
+                    lh, lw = levels[lo, 1], levels[lo, 2]
+                    fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
+                    lh, lw = levels[hi, 1], levels[hi, 2]
+                    fp_hi = _texel_footprint(levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw)
                     ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     p = (v * h + r) * w + cc
@@ -2142,10 +2139,12 @@ def _render_backward(
                             x2 - t * wk, y0, y1, y2, b0, b1, b2,
                         )  # fmt: skip
                         lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
-                        base, lw, lh = _texture_level(levels, lo, t_view)
-                        fp_lo = _texel_footprint(base, lw, lh, tu, tw)
-                        base, lw, lh = _texture_level(levels, hi, t_view)
-                        fp_hi = _texel_footprint(base, lw, lh, tu, tw)
+                        # the levels' records read here, not in a helper (see the note above
+                        # :func:`_texture_uv_at`)
+                        lh, lw = levels[lo, 1], levels[lo, 2]
+                        fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
+                        lh, lw = levels[hi, 1], levels[hi, 2]
+                        fp_hi = _texel_footprint(levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw)
                         ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
                         gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                             mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag,
