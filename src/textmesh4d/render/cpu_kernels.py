@@ -1163,7 +1163,7 @@ def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
 # A texture without mip levels makes the second lookup with weight zero rather than a
 # branch. (A helper that takes arrays and branches, even in what it inlines, keeps
 # reference counts on its arrays: an atomic increment and decrement per array and pixel,
-# which made a textured render four times as slow as one with vertex colors. The level
+# which once took a third of a textured forward's time. The level
 # records are read in the kernels' bodies: a branch-free helper reading them right after
 # the mip choice's branches still kept its count, the compiler having moved the increment
 # into the branches.)
@@ -1212,8 +1212,8 @@ def _texel_footprint(base, lw, lh, u, v):
     y = (dt(1.0) - v) * dt(lh) - dt(0.5)
     xf, yf = _floor(x), _floor(y)
     fx, fy = x - dt(xf), y - dt(yf)  # stays in u's dtype
-    # Python's % without an integer division for the coordinates inside the texture (nearly
-    # all of them; a division costs as much as the rest of a lookup)
+    # Python's %, without its integer division for the coordinates inside the texture
+    # (nearly all of them)
     xa = xf if xf >= 0 and xf < lw else xf % lw
     ya = yf if yf >= 0 and yf < lh else yf % lh
     xb = xa + 1 if xa + 1 < lw else 0
