@@ -1121,40 +1121,11 @@ def _corner_scatter(table, grad_table, t, row, bk, gx, gy, gz):
     return table[t, row, 0] * gx + table[t, row, 1] * gy + table[t, row, 2] * gz
 
 
-@njit(cache=True, inline="always")
-def _screen_derivatives(hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2):
-    """The barycentrics' derivatives per pixel step right (3) and down (3), as the PyTorch
-    path: ``dD_i/dc = w_k·Y'_j − w_j·Y'_k``, ``dD_i/dr = w_j·X'_k − w_k·X'_j`` (shifted
-    corners), then ``(dD − b·ΣdD) / ΣD``."""
-    w0, w1, w2 = hv[v, a, 2], hv[v, b, 2], hv[v, k, 2]
-    c0, c1, c2 = w2 * y1 - w1 * y2, w0 * y2 - w2 * y0, w1 * y0 - w0 * y1
-    r0, r1, r2 = w1 * x2 - w2 * x1, w2 * x0 - w0 * x2, w0 * x1 - w1 * x0
-    s = (x1 * y2 - y1 * x2) + (x2 * y0 - y2 * x0) + (x0 * y1 - y0 * x1)
-    sc, sr = c0 + c1 + c2, r0 + r1 + r2
-    inv = type(s)(1.0) / s  # one division, not six
-    return (
-        (c0 - b0 * sc) * inv,
-        (c1 - b1 * sc) * inv,
-        (c2 - b2 * sc) * inv,
-        (r0 - b0 * sr) * inv,
-        (r1 - b1 * sr) * inv,
-        (r2 - b2 * sr) * inv,
-    )
-
-
-@njit(cache=True, inline="always")
-def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
-    """(u, v) of texture coordinates uvs (T,2) rows c0, c1, c2 weighted by b0, b1, b2."""
-    return (
-        b0 * uvs[c0, 0] + b1 * uvs[c1, 0] + b2 * uvs[c2, 0],
-        b0 * uvs[c0, 1] + b1 * uvs[c1, 1] + b2 * uvs[c2, 1],
-    )
-
-
 # The texture helpers either take arrays and have no branches (see the note above
 # :func:`_lerp`), or take only scalars: the kernels call them in turn, per pixel,
 #
-#     tu, tw, udc, vdc, udr, vdr = _texture_uv_at(...)       # uv and its screen derivatives
+#     uvp = _run_uv_planes(...)                                # once per run
+#     tu, tw, udc, vdc, udr, vdr = _uv_step(uvp, t, inv, ...)  # uv, its screen derivatives
 #     lo, hi, frac = _mip_choice(...)                          # levels and weight
 #     lh, lw = levels[lo, 1], levels[lo, 2]                    # (and for hi)
 #     fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
@@ -1170,18 +1141,40 @@ def _uv_lerp(uvs, c0, c1, c2, b0, b1, b2):
 
 
 @njit(cache=True, inline="always")
-def _texture_uv_at(hv, uvs, uv_faces, f, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2):
-    """The texture coordinates (u, v) of a fragment of face f and their derivatives per
-    pixel step right (u, v) and down (u, v), as ``rasterizer.texture`` with the screen
-    derivatives (corners a, b, k of view v; shifted coordinates x, y; barycentrics b)."""
+def _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, r0, r1, r2):
+    """The texture coordinates along a run of face f (:func:`_run_start`: edge functions d at
+    its first pixel, their steps q per pixel right; r their steps per row down, also constant
+    along a row): for u, then for v, its barycentric numerator Σ d_i·u_i, its step Σ q_i·u_i
+    (as :func:`_plane`) and Σ r_i·u_i (6)."""
     c0, c1, c2 = uv_faces[f, 0], uv_faces[f, 1], uv_faces[f, 2]
-    tu, tw = _uv_lerp(uvs, c0, c1, c2, b0, b1, b2)
-    d0c, d1c, d2c, d0r, d1r, d2r = _screen_derivatives(
-        hv, v, a, b, k, x0, x1, x2, y0, y1, y2, b0, b1, b2
+    u0, u1, u2 = uvs[c0, 0], uvs[c1, 0], uvs[c2, 0]
+    v0, v1, v2 = uvs[c0, 1], uvs[c1, 1], uvs[c2, 1]
+    return (
+        d0 * u0 + d1 * u1 + d2 * u2,
+        q0 * u0 + q1 * u1 + q2 * u2,
+        r0 * u0 + r1 * u1 + r2 * u2,
+        d0 * v0 + d1 * v1 + d2 * v2,
+        q0 * v0 + q1 * v1 + q2 * v2,
+        r0 * v0 + r1 * v1 + r2 * v2,
     )
-    udc, vdc = _uv_lerp(uvs, c0, c1, c2, d0c, d1c, d2c)
-    udr, vdr = _uv_lerp(uvs, c0, c1, c2, d0r, d1r, d2r)
-    return tu, tw, udc, vdc, udr, vdr
+
+
+@njit(cache=True, inline="always")
+def _uv_step(uvp, t, inv, sum_q, sum_r):
+    """(u, v) at step t of a run with planes uvp (:func:`_run_uv_planes`) and 1/Σd = inv, and
+    their derivatives per pixel right (u, v) and down (u, v), as ``rasterizer.texture`` with
+    the screen derivatives: ∂b_i/∂column = (q_i − b_i·Σq)/Σd, so ∂u/∂column =
+    (Σ q_i·u_i − u·Σq)/Σd, and the same down with r (sum_q = Σq, sum_r = Σr)."""
+    tu = (uvp[0] + t * uvp[1]) * inv
+    tw = (uvp[3] + t * uvp[4]) * inv
+    return (
+        tu,
+        tw,
+        (uvp[1] - tu * sum_q) * inv,
+        (uvp[4] - tw * sum_q) * inv,
+        (uvp[2] - tu * sum_r) * inv,
+        (uvp[5] - tw * sum_r) * inv,
+    )
 
 
 @njit(cache=True, inline="always")
@@ -1739,6 +1732,10 @@ def _shade_band(
                 normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
             )
             if textured:  # texture lookups (gathers, wrapping) stay one pixel at a time
+                # the edge functions' steps per row (constant along the run)
+                e0r, e1r, e2r = wb * x2 - wk * x1, wk * x0 - wa * x2, wa * x1 - wb * x0
+                uvp = _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, e0r, e1r, e2r)
+                sum_q, sum_r = q0 + q1 + q2, e0r + e1r + e2r
                 for cc in range(c, end):
                     t = dt(cc - c)
                     inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
@@ -1746,13 +1743,10 @@ def _shade_band(
                     )
                     face_id[v, r, cc] = f
                     depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
-                    tu, tw, udc, vdc, udr, vdr = _texture_uv_at(
-                        hv, uvs, uv_faces, f, v, a, b, k, x0 - t * wa, x1 - t * wb,
-                        x2 - t * wk, y0, y1, y2, b0, b1, b2,
-                    )  # fmt: skip
+                    tu, tw, udc, vdc, udr, vdr = _uv_step(uvp, t, inv, sum_q, sum_r)
                     lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
                     # the levels' records read here, not in a helper (see the note above
-                    # :func:`_texture_uv_at`)
+                    # :func:`_run_uv_planes`)
                     lh, lw = levels[lo, 1], levels[lo, 2]
                     fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
                     lh, lw = levels[hi, 1], levels[hi, 2]
@@ -2122,6 +2116,10 @@ def _render_backward(
                 seven = (zero, zero, zero, zero, zero, zero, zero)
                 acc = seven + seven
                 if textured:  # texture lookups and scatters stay one pixel at a time
+                    # the edge functions' steps per row (constant along the run)
+                    e0r, e1r, e2r = wb * x2 - wk * x1, wk * x0 - wa * x2, wa * x1 - wb * x0
+                    uvp = _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, e0r, e1r, e2r)
+                    sum_q, sum_r = q0 + q1 + q2, e0r + e1r + e2r
                     for cc in range(c, end):
                         p = (v * h + r) * w + cc
                         g0, g1, g2, next_corr = _pixel_gradient(
@@ -2134,13 +2132,10 @@ def _render_backward(
                         inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
                             t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
                         )
-                        tu, tw, udc, vdc, udr, vdr = _texture_uv_at(
-                            hv, uvs, uv_faces, f, v, a, b, k, x0 - t * wa, x1 - t * wb,
-                            x2 - t * wk, y0, y1, y2, b0, b1, b2,
-                        )  # fmt: skip
+                        tu, tw, udc, vdc, udr, vdr = _uv_step(uvp, t, inv, sum_q, sum_r)
                         lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
                         # the levels' records read here, not in a helper (see the note above
-                        # :func:`_texture_uv_at`)
+                        # :func:`_run_uv_planes`)
                         lh, lw = levels[lo, 1], levels[lo, 2]
                         fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
                         lh, lw = levels[hi, 1], levels[hi, 2]
