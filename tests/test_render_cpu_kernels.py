@@ -431,3 +431,35 @@ def test_one_pass_render_of_a_single_texel_texture_equals_the_torch_path():
     torch.testing.assert_close(
         rgb[inside].reshape(-1, 3), tex.reshape(1, 3).expand(int(inside[..., 0].sum()), 3)
     )
+
+
+def test_one_pass_render_of_a_magnified_texture_equals_the_torch_path():
+    """A texture seen larger than its texels (several mip levels, but the level weight is 0:
+    the one-pass kernels then make one lookup instead of two) against the PyTorch path:
+    images and gradients w.r.t. vertices and texture."""
+    v, f = uv_sphere(13, 24, radius=0.7)
+    cams = Cameras.orbit(
+        torch.tensor([15.0, -25.0]), torch.tensor([40.0, 210.0]), 2.4, 45.0, (48, 44)
+    ).to(dtype=torch.float64)
+    uvs = (v[:, :2].double() * 0.5 + 0.5).clamp(0.0, 1.0)  # smooth: about 8 texels across
+    tex = torch.rand(1, 8, 8, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+
+    def make_inputs():
+        return {
+            "vertices": v.double().clone().requires_grad_(True),
+            "uvs": uvs,
+            "texture": tex.clone().requires_grad_(True),
+        }
+
+    results = _render_both(make_inputs, faces=f, cameras=cams, shading="lambert")
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    assert results["torch"][-1].abs().sum() > 0  # the texture's gradient arrives
+    # most footprints are under a texel: level 0 alone
+    from textmesh4d.render.rasterizer import interpolate_fragments
+
+    pos = cams.transform_points(v.double().expand(2, -1, -1))
+    frags = rasterize(pos, f, cams.resolution, derivatives=True)
+    _, uv_dc, uv_dr = interpolate_fragments(uvs, frags, f, derivatives=True)
+    footprint = torch.maximum((uv_dc * 8.0).norm(dim=-1), (uv_dr * 8.0).norm(dim=-1))
+    assert (footprint < 1.0).float().mean() > 0.8

@@ -1129,15 +1129,15 @@ def _corner_scatter(table, grad_table, t, row, bk, gx, gy, gz):
 #     lo, hi, frac = _mip_choice(...)                          # levels and weight
 #     lh, lw = levels[lo, 1], levels[lo, 2]                    # (and for hi)
 #     fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
-#     ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+#     ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)    # or _bilinear at one level
 #
-# A texture without mip levels makes the second lookup with weight zero rather than a
-# branch. (A helper that takes arrays and branches, even in what it inlines, keeps
-# reference counts on its arrays: an atomic increment and decrement per array and pixel,
-# which once took a third of a textured forward's time. The level
-# records are read in the kernels' bodies: a branch-free helper reading them right after
-# the mip choice's branches still kept its count, the compiler having moved the increment
-# into the branches.)
+# A helper that takes arrays and branches, even in what it inlines, keeps reference counts
+# on its arrays: an atomic increment and decrement per array and pixel, which once took a
+# third of a textured forward's time. The kernels' bodies may branch: they read the levels'
+# records (a branch-free helper reading them right after the mip choice still kept its
+# count, the compiler having moved the increment into the choice's branches), and they
+# make one lookup instead of two where the weight of the upper level is zero (magnified
+# textures, textures without mip levels).
 
 
 @njit(cache=True, inline="always")
@@ -1224,6 +1224,16 @@ def _bilinear_channel(texels, fp, ch):
     return (texels[q00, ch] * gx + texels[q10, ch] * fx) * gy + (
         texels[q01, ch] * gx + texels[q11, ch] * fx
     ) * fy
+
+
+@njit(cache=True, inline="always")
+def _bilinear(texels, fp):
+    """The albedo (3) of the lookup of footprint fp (:func:`_texel_footprint`)."""
+    return (
+        _bilinear_channel(texels, fp, 0),
+        _bilinear_channel(texels, fp, 1),
+        _bilinear_channel(texels, fp, 2),
+    )
 
 
 @njit(cache=True, inline="always")
@@ -1749,9 +1759,12 @@ def _shade_band(
                     # :func:`_run_uv_planes`)
                     lh, lw = levels[lo, 1], levels[lo, 2]
                     fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
-                    lh, lw = levels[hi, 1], levels[hi, 2]
-                    fp_hi = _texel_footprint(levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw)
-                    ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+                    if frac > 0:  # between two levels
+                        lh, lw = levels[hi, 1], levels[hi, 2]
+                        fp_hi = _texel_footprint(levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw)
+                        ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+                    else:  # one level: magnified, or no mip levels (the same value)
+                        ar, ag, ab = _bilinear(texels, fp_lo)
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     p = (v * h + r) * w + cc
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
@@ -2138,16 +2151,27 @@ def _render_backward(
                         # :func:`_run_uv_planes`)
                         lh, lw = levels[lo, 1], levels[lo, 2]
                         fp_lo = _texel_footprint(levels[lo, 0] + t_view * lh * lw, lw, lh, tu, tw)
-                        lh, lw = levels[hi, 1], levels[hi, 2]
-                        fp_hi = _texel_footprint(levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw)
-                        ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+                        fp_hi = fp_lo
+                        if frac > 0:  # between two levels
+                            lh, lw = levels[hi, 1], levels[hi, 2]
+                            fp_hi = _texel_footprint(
+                                levels[hi, 0] + t_view * lh * lw, lw, lh, tu, tw
+                            )
+                            ar, ag, ab = _trilinear(texels, fp_lo, fp_hi, frac)
+                        else:  # one level: magnified, or no mip levels (the same value)
+                            ar, ag, ab = _bilinear(texels, fp_lo)
                         gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
                             mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag,
                             ab, g0, g1, g2, zero, zero, zero,
                         )  # fmt: skip
-                        gu, gv = _trilinear_backward(
-                            texels, grad_texels, fp_lo, fp_hi, frac, ga0, ga1, ga2
-                        )
+                        if frac > 0:
+                            gu, gv = _trilinear_backward(
+                                texels, grad_texels, fp_lo, fp_hi, frac, ga0, ga1, ga2
+                            )
+                        else:
+                            gu, gv = _bilinear_backward(
+                                texels, grad_texels, fp_lo, dt(1.0), ga0, ga1, ga2
+                            )
                         glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
                         mean = gx * x + gy * y + gz * z + gu * tu + gv * tw
                         acc = _run_sums(acc, True, t, inv, gx, gy, gz, gu, gv, zero, mean)
