@@ -402,10 +402,10 @@ def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():
 
 
 def test_one_pass_render_of_a_single_texel_texture_equals_the_torch_path():
-    """A 1×1 texture has a single mip level: the one-pass kernels then make the second
-    lookup with weight zero instead of branching. Images and gradients w.r.t. vertices and
-    the texel equal the PyTorch path's (uvs in [-0.5, 1.5]: every coordinate wraps onto
-    the one texel), and every fully covered pixel shows the texel (unlit albedo)."""
+    """A 1×1 texture has a single mip level (the mip choice's other branch). Images and
+    gradients w.r.t. vertices and the texel equal the PyTorch path's (uvs in [-0.5, 1.5]:
+    every coordinate wraps onto the one texel), and every fully covered pixel shows the
+    texel (unlit albedo)."""
     v, f = uv_sphere(9, 16, radius=0.7)
     cams = Cameras.orbit(
         torch.tensor([15.0, -25.0]), torch.tensor([40.0, 210.0]), 2.4, 45.0, (17, 19)
