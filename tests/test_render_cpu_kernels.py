@@ -365,6 +365,37 @@ def test_one_pass_backward_of_faces_spanning_many_rows_equals_the_torch_path(wit
     assert max(rows_per_face) >= 10  # the faces do span many rows
 
 
+def _textured_parity(v, f, cams, uvs, tex, *, uv_grad=False, shading="lambert"):
+    """Render a textured mesh on both paths (float64) and check that images and gradients
+    w.r.t. vertices, texture (and uvs when uv_grad) agree, and that the texture gets a
+    gradient; the results of :func:`_render_both`."""
+
+    def make_inputs():
+        return {
+            "vertices": v.double().clone().requires_grad_(True),
+            "uvs": uvs.clone().requires_grad_(uv_grad),
+            "texture": tex.clone().requires_grad_(True),
+        }
+
+    results = _render_both(make_inputs, faces=f, cameras=cams, shading=shading)
+    for ref, fast in zip(results["torch"], results["numba"], strict=True):
+        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    assert results["torch"][-1].abs().sum() > 0  # the texture's gradient arrives
+    return results
+
+
+def _footprints(v, f, cams, uvs, tex_wh):
+    """Each fragment's screen footprint in level-0 texels of a tex_wh = (W, H) texture: the
+    larger of the uv steps per pixel right and down (what the mip choice takes the log2 of)."""
+    from textmesh4d.render.rasterizer import interpolate_fragments
+
+    pos = cams.transform_points(v.double().expand(len(cams), -1, -1))
+    frags = rasterize(pos, f, cams.resolution, derivatives=True)
+    _, uv_dc, uv_dr = interpolate_fragments(uvs, frags, f, derivatives=True)
+    scale = torch.tensor(tex_wh, dtype=torch.float64)
+    return torch.maximum((uv_dc * scale).norm(dim=-1), (uv_dr * scale).norm(dim=-1))
+
+
 def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():
     """A texture seen smaller than its texels (trilinear between mip levels, fractional level
     weights) through the one-pass kernel, and with uvs that want a gradient (the fragment
@@ -378,26 +409,9 @@ def test_one_pass_render_of_a_minified_texture_equals_the_torch_path():
     tex = torch.rand(2, 64, 48, 3, dtype=torch.float64, generator=g)  # one texture per view
 
     for uv_grad in (False, True):
-
-        def make_inputs(uv_grad=uv_grad):
-            return {
-                "vertices": v.double().clone().requires_grad_(True),
-                "uvs": uvs.clone().requires_grad_(uv_grad),
-                "texture": tex.clone().requires_grad_(True),
-            }
-
-        results = _render_both(make_inputs, faces=f, cameras=cams, shading="lambert")
-        for ref, fast in zip(results["torch"], results["numba"], strict=True):
-            torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
-        assert results["torch"][-1].abs().sum() > 0  # the texture's gradient arrives
+        _textured_parity(v, f, cams, uvs, tex, uv_grad=uv_grad)
     # the footprints span several texels: the lookups blend two mip levels
-    from textmesh4d.render.rasterizer import interpolate_fragments
-
-    pos = cams.transform_points(v.double().expand(2, -1, -1))
-    frags = rasterize(pos, f, cams.resolution, derivatives=True)
-    _, uv_dc, uv_dr = interpolate_fragments(uvs, frags, f, derivatives=True)
-    scale = torch.tensor([48.0, 64.0], dtype=torch.float64)
-    lod = torch.log2(torch.maximum((uv_dc * scale).norm(dim=-1), (uv_dr * scale).norm(dim=-1)))
+    lod = torch.log2(_footprints(v, f, cams, uvs, (48.0, 64.0)))
     assert ((lod > 1.2) & (lod % 1 > 0.1) & (lod % 1 < 0.9)).float().mean() > 0.5
 
 
@@ -413,17 +427,7 @@ def test_one_pass_render_of_a_single_texel_texture_equals_the_torch_path():
     g = torch.Generator().manual_seed(5)
     uvs = torch.rand(v.shape[0], 2, dtype=torch.float64, generator=g) * 2.0 - 0.5
     tex = torch.rand(1, 1, 3, dtype=torch.float64, generator=g)
-
-    def make_inputs():
-        return {
-            "vertices": v.double().clone().requires_grad_(True),
-            "uvs": uvs,
-            "texture": tex.clone().requires_grad_(True),
-        }
-
-    results = _render_both(make_inputs, faces=f, cameras=cams, shading="albedo")
-    for ref, fast in zip(results["torch"], results["numba"], strict=True):
-        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    results = _textured_parity(v, f, cams, uvs, tex, shading="albedo")
     # unlit albedo of a single texel: every covered pixel shows it
     rgb, alpha = results["numba"][0], results["numba"][1]
     inside = (alpha[..., 0] == 1).unsqueeze(-1).expand_as(rgb)
@@ -443,23 +447,7 @@ def test_one_pass_render_of_a_magnified_texture_equals_the_torch_path():
     ).to(dtype=torch.float64)
     uvs = (v[:, :2].double() * 0.5 + 0.5).clamp(0.0, 1.0)  # smooth: about 8 texels across
     tex = torch.rand(1, 8, 8, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-
-    def make_inputs():
-        return {
-            "vertices": v.double().clone().requires_grad_(True),
-            "uvs": uvs,
-            "texture": tex.clone().requires_grad_(True),
-        }
-
-    results = _render_both(make_inputs, faces=f, cameras=cams, shading="lambert")
-    for ref, fast in zip(results["torch"], results["numba"], strict=True):
-        torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
-    assert results["torch"][-1].abs().sum() > 0  # the texture's gradient arrives
+    _textured_parity(v, f, cams, uvs, tex)
     # most footprints are under a texel: level 0 alone
-    from textmesh4d.render.rasterizer import interpolate_fragments
-
-    pos = cams.transform_points(v.double().expand(2, -1, -1))
-    frags = rasterize(pos, f, cams.resolution, derivatives=True)
-    _, uv_dc, uv_dr = interpolate_fragments(uvs, frags, f, derivatives=True)
-    footprint = torch.maximum((uv_dc * 8.0).norm(dim=-1), (uv_dr * 8.0).norm(dim=-1))
+    footprint = _footprints(v, f, cams, uvs, (8.0, 8.0))
     assert (footprint < 1.0).float().mean() > 0.8
