@@ -1188,6 +1188,8 @@ def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
     # products, not ** 2: numba calls pow() for a float power
     xc, yc, xr, yr = udc * wt, vdc * ht, udr * wt, vdr * ht
     fp = max(math.sqrt(xc * xc + yc * yc), math.sqrt(xr * xr + yr * yr))
+    if fp <= dt(1.0):  # magnified: log2 ≤ 0 clamps to level 0 (no log2 to take)
+        return 0, 1, dt(0.0)
     # math.log2 returns float64: cast back, or everything downstream of the albedo (and the
     # kernels' sums) would be promoted to float64 in a float32 render
     lod = dt(min(max(math.log2(max(fp, dt(1e-12))), 0.0), n_levels - 1.0))
