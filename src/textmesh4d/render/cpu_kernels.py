@@ -1185,7 +1185,6 @@ def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
     dt = type(udc)
     if n_levels < 2:
         return 0, 0, dt(0.0)
-    # products, not ** 2: numba calls pow() for a float power
     xc, yc, xr, yr = udc * wt, vdc * ht, udr * wt, vdr * ht
     fp = max(math.sqrt(xc * xc + yc * yc), math.sqrt(xr * xr + yr * yr))
     if fp <= dt(1.0):  # magnified: log2 ≤ 0 clamps to level 0 (no log2 to take)
