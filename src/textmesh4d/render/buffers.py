@@ -69,13 +69,13 @@ def empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     for s in shape:
         n *= int(s)
     np_dtype = _TORCH_TO_NUMPY.get(dtype)
+    nbytes = 0 if np_dtype is None else n * np.dtype(np_dtype).itemsize
     use_huge = (
-        np_dtype is not None
+        nbytes >= HUGE_PAGE_MIN_BYTES
         and sys.platform.startswith("linux")
         and hasattr(mmap, "MADV_HUGEPAGE")
-        and n * np.dtype(np_dtype).itemsize >= HUGE_PAGE_MIN_BYTES
     )
-    raw = _huge_page_array(n * np.dtype(np_dtype).itemsize) if use_huge else None
+    raw = _huge_page_array(nbytes) if use_huge else None
     if raw is None:
         return torch.empty(shape, dtype=dtype)
     return torch.from_numpy(raw.view(np_dtype).reshape(shape))

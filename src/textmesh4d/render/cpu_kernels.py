@@ -1241,15 +1241,10 @@ def _bilinear(texels, fp):
 def _trilinear(texels, fp_lo, fp_hi, frac):
     """The albedo (3) of the lookups of footprints fp_lo and fp_hi (:func:`_texel_footprint`)
     weighted 1 − frac and frac."""
-    one = type(frac)(1.0)
-    return (
-        _bilinear_channel(texels, fp_lo, 0) * (one - frac)
-        + _bilinear_channel(texels, fp_hi, 0) * frac,
-        _bilinear_channel(texels, fp_lo, 1) * (one - frac)
-        + _bilinear_channel(texels, fp_hi, 1) * frac,
-        _bilinear_channel(texels, fp_lo, 2) * (one - frac)
-        + _bilinear_channel(texels, fp_hi, 2) * frac,
-    )
+    r0, g0, b0 = _bilinear(texels, fp_lo)
+    r1, g1, b1 = _bilinear(texels, fp_hi)
+    keep = type(frac)(1.0) - frac
+    return r0 * keep + r1 * frac, g0 * keep + g1 * frac, b0 * keep + b1 * frac
 
 
 @njit(cache=True, inline="always")
