@@ -111,20 +111,17 @@ def _worker(
         from textmesh4d.render import render
 
         options = {"shading": "lambert", "cull_backfaces": cull, "backend": backend}
-        tex = None
+        # the albedo, with a gradient in forward_backward: vertex colors or a texture
+        albedo_arg, albedo = "vertex_colors", colors
         if texture:
             # per-vertex uvs of the sphere's xy (no seam); one texture for all views
-            uvs = (vertices[:, :2] * 0.5 + 0.5).clamp(0.0, 1.0)
+            options["uvs"] = (vertices[:, :2] * 0.5 + 0.5).clamp(0.0, 1.0)
             tex = torch.rand(1, texture, texture, 3, generator=torch.Generator().manual_seed(2))
-            tex = tex.to(device)
-            options["uvs"] = uvs
+            albedo_arg, albedo = "texture", tex.to(device)
 
         def forward():
             with torch.no_grad():
-                if tex is None:
-                    render(vertices, faces, cams, vertex_colors=colors, **options)
-                else:
-                    render(vertices, faces, cams, texture=tex, **options)
+                render(vertices, faces, cams, **{albedo_arg: albedo}, **options)
 
         grad = torch.rand(
             batch, resolution, resolution, 3, generator=torch.Generator().manual_seed(1)
@@ -132,12 +129,8 @@ def _worker(
 
         def forward_backward():
             v = vertices.clone().requires_grad_(True)
-            if tex is None:
-                c = colors.clone().requires_grad_(True)
-                out = render(v, faces, cams, vertex_colors=c, **options)
-            else:
-                t = tex.clone().requires_grad_(True)
-                out = render(v, faces, cams, texture=t, **options)
+            a = albedo.clone().requires_grad_(True)
+            out = render(v, faces, cams, **{albedo_arg: a}, **options)
             out.rgb.backward(grad)
 
         sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
