@@ -73,10 +73,6 @@ SHADE_LANES = 8
 """Pixels of a run the shading computes at once, branch-free (runs are a few pixels long:
 wider chunks waste more lanes than they save)."""
 
-GRAD_LANES = 4
-"""Pixels of a run the render's backward computes at once, branch-free: fewer than the
-shading's, as each chunk also ends in 17 sums across its lanes."""
-
 
 @njit(cache=True, inline="always")
 def _ceil(x):
@@ -1178,6 +1174,16 @@ def _uv_step(uvp, t, inv, sum_q, sum_r):
 
 
 @njit(cache=True, inline="always")
+def _shift_uv_planes(uvp, col, row):
+    """The planes uvp (:func:`_run_uv_planes`) set up at a pixel, moved col columns and row
+    rows from it (the steps stay)."""
+    return (
+        uvp[0] + col * uvp[1] + row * uvp[2], uvp[1], uvp[2],
+        uvp[3] + col * uvp[4] + row * uvp[5], uvp[4], uvp[5],
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
 def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
     """(lower level, upper level, weight of the upper one) of the trilinear lookup, as
     ``rasterizer.texture``: level log2 of the larger screen footprint in level-0 texels
@@ -1581,14 +1587,15 @@ class VertexNormals(torch.autograd.Function):
 #    blend across them, in place.
 #
 # What backward needs is the int32 face-id image, the blended pairs and the unblended colors
-# of their two pixels. The backward kernel walks the same runs, recomputes each covered
-# pixel's shading (:data:`GRAD_LANES` at a time) and pushes the image gradient through it;
-# a run's share reduces to a few sums over it (:func:`_run_sums`), added to its face's sums
-# (:func:`_fold_run`), and after the view's rows each face seen passes them to its corners'
-# attributes and positions once (:func:`_scatter_face_plane`, :func:`_face_bary_backward`:
-# the edge functions are linear in the pixel's column and row); the blend's gradient is routed the same way
-# to the pixels of each pair, and through the edge crossing to the projected silhouette
-# vertices.
+# of their two pixels. The backward kernel takes each view's covered pixels face by face:
+# it lists the view's runs (and the silhouette corrections), groups them by face, gathers a
+# face's pixels into flat buffers and recomputes their shading in one branch-free loop
+# (vector instructions across the face's pixels), pushing the image gradient through it.
+# A face's share reduces to a few sums over its pixels (:func:`_face_sums`), which pass to
+# its corners' attributes and positions once (:func:`_scatter_face_plane`,
+# :func:`_face_bary_backward`: the edge functions are linear in the pixel's column and
+# row); the blend's gradient is routed the same way to the pixels of each pair, and
+# through the edge crossing to the projected silhouette vertices.
 # Images and gradients equal the fragment path's (to rounding: sums are taken in another
 # order), which the tests check against the PyTorch reference.
 
@@ -1884,69 +1891,146 @@ def _project_backward(hv, row, gx, gy, grad_hv):
 
 
 @njit(cache=True, inline="always")
-def _pixel_gradient(grad_rgb, corr, corr_pixel, order, next_corr, p):
-    """The gradient (3) of pixel p's unblended color: its rgb gradient plus the silhouette
-    corrections for p, taken from corr (rows order[next_corr:], sorted by corr_pixel) while
-    they are p's; and the next correction's position."""
-    g0, g1, g2 = grad_rgb[p, 0], grad_rgb[p, 1], grad_rgb[p, 2]
-    while next_corr < order.shape[0] and corr_pixel[order[next_corr]] == p:
-        q = order[next_corr]
-        g0, g1, g2 = g0 + corr[q, 0], g1 + corr[q, 1], g2 + corr[q, 2]
-        next_corr += 1
-    return g0, g1, g2, next_corr
+def _face_plane(table, t, a, b, k, d, q, s, ch):
+    """(Σ d_i·A_i, Σ q_i·A_i, Σ s_i·A_i) for channel ch of table (B|1,V,3) row t at the corners
+    a, b, k: the barycentric numerator of the attribute at a face's reference pixel and its
+    steps per column and per row, for the edge functions d (3) there and their steps q (3)
+    per column and s (3) per row."""
+    ta, tb, tk = table[t, a, ch], table[t, b, ch], table[t, k, ch]
+    return (
+        d[0] * ta + d[1] * tb + d[2] * tk,
+        q[0] * ta + q[1] * tb + q[2] * tk,
+        s[0] * ta + s[1] * tb + s[2] * tk,
+    )
 
 
 @njit(cache=True, inline="always")
-def _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean):
-    """acc (14,) plus one pixel's share at step t of a run (none unless ok, whatever its values):
-    (Σ g/s_t, Σ t·g/s_t) for the normal's gradient g (3 each), then for the albedo's or uv's
-    gradient (3 each), then for the mean (1 each), with 1/s_t = inv. Scalars only."""
-    zero = type(t)(0.0)
-    w = inv if ok else zero
-    gx = gx * w if ok else zero
-    gy = gy * w if ok else zero
-    gz = gz * w if ok else zero
-    ga0 = ga0 * w if ok else zero
-    ga1 = ga1 * w if ok else zero
-    ga2 = ga2 * w if ok else zero
-    mean = mean * w if ok else zero
+def _face_plane3(table, t, a, b, k, d, q, s):
+    """The three channels' :func:`_face_plane` triples, channel-major (9)."""
     return (
-        acc[0] + gx, acc[1] + gy, acc[2] + gz,
-        acc[3] + t * gx, acc[4] + t * gy, acc[5] + t * gz,
-        acc[6] + ga0, acc[7] + ga1, acc[8] + ga2,
-        acc[9] + t * ga0, acc[10] + t * ga1, acc[11] + t * ga2,
-        acc[12] + mean, acc[13] + t * mean,
+        _face_plane(table, t, a, b, k, d, q, s, 0)
+        + _face_plane(table, t, a, b, k, d, q, s, 1)
+        + _face_plane(table, t, a, b, k, d, q, s, 2)
+    )
+
+
+@njit(cache=True, inline="always")
+def _shift_planes(pl, col, row):
+    """The :func:`_plane3` pairs (numerator, step per column) of the :func:`_face_plane3`
+    planes pl at the pixel col columns and row rows from the face's reference pixel (6)."""
+    return (
+        pl[0] + col * pl[1] + row * pl[2], pl[1],
+        pl[3] + col * pl[4] + row * pl[5], pl[4],
+        pl[6] + col * pl[7] + row * pl[8], pl[7],
     )  # fmt: skip
 
 
-# The face sums of the backward (FACE_SUMS per face and view): for each of the 7 run sums'
-# quantities q (the normal's gradient / s (3), the albedo's or uv's (3), the mean m / s (1)),
-# Σ q, Σ Δc·q and Σ Δr·q over the face's pixels, Δc, Δr their column and row from the face's
-# reference pixel (its first run's first pixel). A face shows in a run per row it spans
-# (about 11 at 10k faces, 512²): its corners are scattered to once, not per run.
+@njit(cache=True, inline="always")
+def _face_pixel(dc, dr, d, q, s, pn, pp, ex, ey, ez):
+    """The pixel dc columns and dr rows from a face's reference pixel, with the edge functions
+    d (3) there, their steps q (3) per column and s (3) per row, the normal and point planes
+    pn, pp (:func:`_face_plane3`) and the eye (ex, ey, ez): (1/Σd, the interpolated normal x
+    (3), its unit n (3), max(|x|, eps), |x| (as :func:`_unit`), and −1 where n points away
+    from the eye, else +1). Scalars and tuples only."""
+    e0 = d[0] + dc * q[0] + dr * s[0]
+    e1 = d[1] + dc * q[1] + dr * s[1]
+    e2 = d[2] + dc * q[2] + dr * s[2]
+    inv = type(dc)(1.0) / (e0 + e1 + e2)
+    x = (pn[0] + dc * pn[1] + dr * pn[2]) * inv
+    y = (pn[3] + dc * pn[4] + dr * pn[5]) * inv
+    z = (pn[6] + dc * pn[7] + dr * pn[8]) * inv
+    nx, ny, nz, m, length = _unit(x, y, z)
+    px = (pp[0] + dc * pp[1] + dr * pp[2]) * inv
+    py = (pp[3] + dc * pp[4] + dr * pp[5]) * inv
+    pz = (pp[6] + dc * pp[7] + dr * pp[8]) * inv
+    dot = nx * (ex - px) + ny * (ey - py) + nz * (ez - pz)
+    sgn = type(dc)(-1.0 if dot < 0 else 1.0)
+    return inv, x, y, z, nx, ny, nz, m, length, sgn
+
+
+@njit(cache=True, inline="always")
+def _face_albedo(has_colors, gray, pa, dc, dr, inv):
+    """The albedo at a face's pixel (:func:`_face_pixel`): the vertex colors' planes pa
+    (:func:`_face_plane3`) over 1/Σd = inv, or the constant gray. Scalars and tuples only."""
+    if has_colors:
+        return (
+            (pa[0] + dc * pa[1] + dr * pa[2]) * inv,
+            (pa[3] + dc * pa[4] + dr * pa[5]) * inv,
+            (pa[6] + dc * pa[7] + dr * pa[8]) * inv,
+        )
+    return gray, gray, gray
+
+
+@njit(cache=True, inline="always")
+def _sum3(acc, j, q, dc, dr):
+    """acc's sums of quantity j (Σ q, Σ Δc·q, Σ Δr·q) with one pixel's q added."""
+    return acc[3 * j] + q, acc[3 * j + 1] + dc * q, acc[3 * j + 2] + dr * q
+
+
+# The face sums of the backward (FACE_SUMS): for each of 7 quantities q — the normal's
+# gradient / s (3), the albedo's or uv's (3), the mean m / s (1), with s = Σd the pixel's
+# barycentric denominator — Σ q, Σ Δc·q and Σ Δr·q over the face's pixels, Δc, Δr their
+# column and row from the face's reference pixel. Every gradient a face passes to its
+# corners is a combination of these (the edge functions are linear in Δc and Δr).
 FACE_SUMS = 21
 
 
 @njit(cache=True, inline="always")
-def _fold_quantity(sums, f, j, s_q, t_q, dc, dr):
-    """Add to face f's sums of quantity j (Σ q, Σ Δc·q, Σ Δr·q) those of a run dc columns and
-    dr rows from the face's reference pixel, from the run's Σ q = s_q and Σ t·q = t_q
-    (Σ Δc·q = dc·Σ q + Σ t·q, Σ Δr·q = dr·Σ q)."""
-    sums[f, 3 * j] += s_q
-    sums[f, 3 * j + 1] += dc * s_q + t_q
-    sums[f, 3 * j + 2] += dr * s_q
+def _face_sums(acc, dc, dr, inv, gx, gy, gz, ga0, ga1, ga2, mean):
+    """acc (FACE_SUMS,) plus one pixel's shares: the normal's gradient g, the albedo's or uv's
+    ga and the mean, each over s (1/s = inv), at Δc = dc, Δr = dr. Scalars only."""
+    return (
+        _sum3(acc, 0, gx * inv, dc, dr)
+        + _sum3(acc, 1, gy * inv, dc, dr)
+        + _sum3(acc, 2, gz * inv, dc, dr)
+        + _sum3(acc, 3, ga0 * inv, dc, dr)
+        + _sum3(acc, 4, ga1 * inv, dc, dr)
+        + _sum3(acc, 5, ga2 * inv, dc, dr)
+        + _sum3(acc, 6, mean * inv, dc, dr)
+    )
 
 
 @njit(cache=True, inline="always")
-def _fold_run(sums, f, acc, dc, dr):
-    """Add a run's sums acc (14, :func:`_run_sums`) to face f's row of sums (F, FACE_SUMS)."""
-    _fold_quantity(sums, f, 0, acc[0], acc[3], dc, dr)  # the normal's gradient
-    _fold_quantity(sums, f, 1, acc[1], acc[4], dc, dr)
-    _fold_quantity(sums, f, 2, acc[2], acc[5], dc, dr)
-    _fold_quantity(sums, f, 3, acc[6], acc[9], dc, dr)  # the albedo's or uv's
-    _fold_quantity(sums, f, 4, acc[7], acc[10], dc, dr)
-    _fold_quantity(sums, f, 5, acc[8], acc[11], dc, dr)
-    _fold_quantity(sums, f, 6, acc[12], acc[13], dc, dr)  # the mean's
+def _sum2(run, j, q, t):
+    """run's sums of quantity j (Σ q, Σ t·q) with the share q at step t added."""
+    return run[2 * j] + q, run[2 * j + 1] + t * q
+
+
+@njit(cache=True, inline="always")
+def _run_sums(run, t, inv, gx, gy, gz, ga0, ga1, ga2, mean):
+    """run (14,) plus the shares of a run's pixel at step t (:func:`_face_sums`'s quantities,
+    over s: 1/s = inv): Σ q and Σ t·q for each. Scalars only."""
+    return (
+        _sum2(run, 0, gx * inv, t)
+        + _sum2(run, 1, gy * inv, t)
+        + _sum2(run, 2, gz * inv, t)
+        + _sum2(run, 3, ga0 * inv, t)
+        + _sum2(run, 4, ga1 * inv, t)
+        + _sum2(run, 5, ga2 * inv, t)
+        + _sum2(run, 6, mean * inv, t)
+    )
+
+
+@njit(cache=True, inline="always")
+def _fold3(acc, run, j, col, row):
+    """Quantity j's face sums (:func:`_face_sums`) plus a run's (:func:`_run_sums`) that starts
+    col columns and row rows from the face's reference pixel: Σ Δc·q = col·Σ q + Σ t·q."""
+    sq, tq = run[2 * j], run[2 * j + 1]
+    return acc[3 * j] + sq, acc[3 * j + 1] + (col * sq + tq), acc[3 * j + 2] + row * sq
+
+
+@njit(cache=True, inline="always")
+def _fold_run(acc, run, col, row):
+    """The face sums acc (FACE_SUMS) plus a run's sums run (14) (:func:`_fold3`)."""
+    return (
+        _fold3(acc, run, 0, col, row)
+        + _fold3(acc, run, 1, col, row)
+        + _fold3(acc, run, 2, col, row)
+        + _fold3(acc, run, 3, col, row)
+        + _fold3(acc, run, 4, col, row)
+        + _fold3(acc, run, 5, col, row)
+        + _fold3(acc, run, 6, col, row)
+    )
 
 
 @njit(cache=True, inline="always")
@@ -2034,7 +2118,6 @@ def _render_backward(
     want_alpha = grad_alpha.shape[0] > 0
     has_colors = colors.shape[0] > 0
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
-    gbuf = np.empty((3, GRAD_LANES), hv.dtype)  # the image gradients of a chunk of a run
     n_tex_views = _texture_views(texels, levels)
     n_levels, tex_w, tex_h = levels.shape[0], tex_size[0], tex_size[1]
     proj, _ = _project(hv)
@@ -2069,13 +2152,27 @@ def _render_backward(
         _project_backward(hv, pairs[m, 3], gbx, gby, grad_hv)
     order = np.argsort(corr_pixel, kind="mergesort")
     next_corr, n_corr = 0, order.shape[0]
-    # per face of the current view: its sums (FACE_SUMS), reference pixel (row, column; −1:
-    # not seen yet) and the faces seen, in order
+    # Per view, its covered pixels are taken face by face: the runs (the pixels of a row
+    # showing one face) and the silhouette corrections of the view are listed in pixel order,
+    # grouped by face (a counting sort), and each face's pixels are gathered into flat
+    # buffers (column and row from the face's reference pixel, its first, and the image
+    # gradient) that one branch-free loop shades again and pushes the gradient through
+    # (vector instructions across all the face's pixels, about 60 at 10k faces 512²); the
+    # shares add up to the face's sums, which its corners get once. A correction is a pixel
+    # of its own with the correction as its gradient: everything is linear in the image
+    # gradient. Entries: face, row, column, and the run's length, or −(correction index).
     n_faces = faces.shape[0]
-    face_sums = np.empty((n_faces, FACE_SUMS), hv.dtype)
-    face_ref = np.full((n_faces, 2), -1, np.int64)
-    seen = np.empty(n_faces, np.int64)
-    n_seen = 0
+    n_entries = hw + n_corr
+    entries = np.empty((n_entries, 4), np.int32)
+    grouped = np.empty((n_entries, 4), np.int32)
+    count = np.zeros(n_faces, np.int64)  # per face of the view: its entries, then its end
+    seen = np.empty(n_faces, np.int64)  # the faces of the view, in pixel order
+    # a face's pixels, padded with zero gradients to whole LANES (no scalar tail)
+    n_buf = n_entries + LANES
+    buf_dc, buf_dr = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
+    buf_g0, buf_g1 = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
+    buf_g2 = np.empty(n_buf, hv.dtype)
+    sums = np.empty((1, FACE_SUMS), hv.dtype)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2084,64 +2181,107 @@ def _render_backward(
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
         glx = gly = glz = zero
+        n_ent, n_seen = 0, 0
         for r in range(h):
             c = 0
             while c < w:
                 f = face_id[v, r, c]
-                if f < 0 and not want_bg:  # nothing to do until the next covered pixel
-                    c += 1
-                    while c < w and face_id[v, r, c] < 0:
-                        c += 1
-                    continue
                 if f < 0:
-                    p = (v * h + r) * w + c
-                    g0, g1, g2, next_corr = _pixel_gradient(
-                        grad_rgb, corr, corr_pixel, order, next_corr, p
-                    )
-                    grad_background[p, 0], grad_background[p, 1] = g0, g1
-                    grad_background[p, 2] = g2
+                    if want_bg:  # the silhouette corrections are added below
+                        p = (v * h + r) * w + c
+                        grad_background[p, 0], grad_background[p, 1] = (
+                            grad_rgb[p, 0],
+                            grad_rgb[p, 1],
+                        )
+                        grad_background[p, 2] = grad_rgb[p, 2]
                     c += 1
                     continue
-                # the corrections of skipped background pixels are not needed
-                p = (v * h + r) * w + c
-                while next_corr < n_corr and corr_pixel[order[next_corr]] < p:
-                    next_corr += 1
-                # a run of pixels showing face f (:func:`_run_start`). Along it the
-                # barycentrics are (d_i + t·q_i)/s_t, so every gradient the run adds to the
-                # corners is a combination of a few sums over it, kept in registers: of
-                # g/s_t and t·g/s_t for the normal's and the albedo's (or uv's) gradients g,
-                # and for m = Σ_i b_i·∂L/∂b_i (the mean the barycentrics' backward removes)
                 end = c + 1
                 while end < w and face_id[v, r, end] == f:
                     end += 1
-                a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
-                    _run_start(hv, faces, f, v, r, c)
+                if count[f] == 0:
+                    seen[n_seen] = f
+                    n_seen += 1
+                count[f] += 1
+                entries[n_ent, 0], entries[n_ent, 1] = f, r
+                entries[n_ent, 2], entries[n_ent, 3] = c, end - c
+                n_ent += 1
+                c = end
+        view_end = (v + 1) * hw
+        while next_corr < n_corr and corr_pixel[order[next_corr]] < view_end:
+            qc = order[next_corr]
+            next_corr += 1
+            p = corr_pixel[qc]
+            r = (p - v * hw) // w
+            c = p - v * hw - r * w
+            f = face_id[v, r, c]
+            if f < 0:
+                if want_bg:
+                    for ch in range(3):
+                        grad_background[p, ch] += corr[qc, ch]
+                continue
+            count[f] += 1
+            entries[n_ent, 0], entries[n_ent, 1] = f, r
+            entries[n_ent, 2], entries[n_ent, 3] = c, -qc
+            n_ent += 1
+        # group by face (stable: a face's first entry is its first run)
+        start = 0
+        for m in range(n_seen):
+            f = seen[m]
+            start, count[f] = start + count[f], start
+        for e in range(n_ent):
+            f = entries[e, 0]
+            slot = count[f]
+            count[f] = slot + 1
+            for j in range(4):
+                grouped[slot, j] = entries[e, j]
+        begin = 0
+        for m in range(n_seen):
+            f = seen[m]
+            stop = count[f]
+            count[f] = 0
+            r0, c0 = grouped[begin, 1], grouped[begin, 2]
+            a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
+                _run_start(hv, faces, f, v, r0, c0)
+            )
+            # the edge functions' steps per row: ∂d_i/∂y = w_j·x_k − x_j·w_k
+            s_row = (wb * x2 - x1 * wk, wk * x0 - x2 * wa, wa * x1 - x0 * wb)
+            d, q = (d0, d1, d2), (q0, q1, q2)
+            pn = _face_plane3(normals, tn, a, b, k, d, q, s_row)
+            pp = _face_plane3(points, tp, a, b, k, d, q, s_row)
+            pa = _face_plane3(albedo, ta, a, b, k, d, q, s_row)
+            first, begin = begin, stop
+            seven = (zero, zero, zero, zero, zero, zero, zero)
+            acc = seven + seven + seven
+            if textured:  # texture lookups and scatters stay one pixel at a time
+                uvp = _run_uv_planes(
+                    uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, s_row[0], s_row[1], s_row[2]
                 )
-                pn, pp, pa = _run_planes(
-                    normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
-                )
-                # sums over the run: of the normal's gradient / s_t and t·it (6), of the albedo's
-                # (vertex colors) or uv's (6), of the mean m / s_t and t·it (2)
-                seven = (zero, zero, zero, zero, zero, zero, zero)
-                acc = seven + seven
-                if textured:  # texture lookups and scatters stay one pixel at a time
-                    # the edge functions' steps per row (constant along the run)
-                    e0r, e1r, e2r = wb * x2 - wk * x1, wk * x0 - wa * x2, wa * x1 - wb * x0
-                    uvp = _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, e0r, e1r, e2r)
-                    sum_q, sum_r = q0 + q1 + q2, e0r + e1r + e2r
-                    for cc in range(c, end):
-                        p = (v * h + r) * w + cc
-                        g0, g1, g2, next_corr = _pixel_gradient(
-                            grad_rgb, corr, corr_pixel, order, next_corr, p
-                        )
+                sum_q, sum_r = q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2]
+                for e in range(first, stop):  # run by run: its planes, shifted to its start
+                    col, row = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0)
+                    n, p = grouped[e, 3], (v * h + grouped[e, 1]) * w + grouped[e, 2]
+                    e_run = (
+                        d0 + col * q0 + row * s_row[0],
+                        d1 + col * q1 + row * s_row[1],
+                        d2 + col * q2 + row * s_row[2],
+                    )
+                    pn_run, pp_run = _shift_planes(pn, col, row), _shift_planes(pp, col, row)
+                    uvp_run = _shift_uv_planes(uvp, col, row)
+                    run = seven + seven
+                    for t in range(max(n, 1)):
+                        if n > 0:
+                            g0, g1, g2 = grad_rgb[p + t, 0], grad_rgb[p + t, 1], grad_rgb[p + t, 2]
+                        else:  # a silhouette correction
+                            g0, g1, g2 = corr[-n, 0], corr[-n, 1], corr[-n, 2]
                         # the forward's values again (written out here rather than in a
                         # helper: arrays in an inlined helper with branches cost reference
                         # counting)
-                        t = dt(cc - c)
-                        inv, b0, b1, b2, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
-                            t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                        )
-                        tu, tw, udc, vdc, udr, vdr = _uv_step(uvp, t, inv, sum_q, sum_r)
+                        inv, _, _, _, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
+                            dt(t), e_run[0], e_run[1], e_run[2], q0, q1, q2, pn_run, pp_run,
+                            ex, ey, ez,
+                        )  # fmt: skip
+                        tu, tw, udc, vdc, udr, vdr = _uv_step(uvp_run, dt(t), inv, sum_q, sum_r)
                         lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
                         # the levels' records read here, not in a helper (see the note above
                         # :func:`_run_uv_planes`)
@@ -2157,8 +2297,8 @@ def _render_backward(
                         else:  # one level: magnified, or no mip levels (the same value)
                             ar, ag, ab = _bilinear(texels, fp_lo)
                         gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
-                            mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag,
-                            ab, g0, g1, g2, zero, zero, zero,
+                            mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
+                            g0, g1, g2, zero, zero, zero,
                         )  # fmt: skip
                         if frac > 0:
                             gu, gv = _trilinear_backward(
@@ -2170,85 +2310,72 @@ def _render_backward(
                             )
                         glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
                         mean = gx * x + gy * y + gz * z + gu * tu + gv * tw
-                        acc = _run_sums(acc, True, t, inv, gx, gy, gz, gu, gv, zero, mean)
-                else:
-                    # GRAD_LANES pixels at a time, branch-free (vector instructions): their
-                    # image gradients first, in pixel order (the silhouette corrections are
-                    # merged one by one), zero past the run
-                    for start in range(c, end, GRAD_LANES):
-                        n = min(GRAD_LANES, end - start)
-                        for j in range(GRAD_LANES):
-                            g0 = g1 = g2 = zero
-                            if j < n:
-                                g0, g1, g2, next_corr = _pixel_gradient(
-                                    grad_rgb, corr, corr_pixel, order, next_corr,
-                                    (v * h + r) * w + start + j,
-                                )  # fmt: skip
-                            gbuf[0, j], gbuf[1, j], gbuf[2, j] = g0, g1, g2
-                        t_start, n_lanes = dt(start - c), np.uint64(n)
-                        for j in range(np.uint64(GRAD_LANES)):
-                            t = t_start + dt(j)
-                            inv, _, _, _, x, y, z, nx, ny, nz, length_m, length, s = _run_pixel(
-                                t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                            )
-                            ar, ag, ab = _run_albedo(has_colors, gray, pa, t, inv)
-                            gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
-                                mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar,
-                                ag, ab, gbuf[0, j], gbuf[1, j], gbuf[2, j], zero, zero, zero,
-                            )  # fmt: skip
-                            mean = gx * x + gy * y + gz * z
-                            if has_colors:
-                                mean += ga0 * ar + ga1 * ag + ga2 * ab
-                            ok = j < n_lanes  # past the run: no share, whatever its values
-                            glx += g_d * nx if ok else zero
-                            gly += g_d * ny if ok else zero
-                            glz += g_d * nz if ok else zero
-                            acc = _run_sums(acc, ok, t, inv, gx, gy, gz, ga0, ga1, ga2, mean)
-                # the run's sums join its face's: the corners get their gradients once per
-                # face and view, after the rows
-                if face_ref[f, 0] < 0:
-                    face_ref[f, 0], face_ref[f, 1] = r, c
-                    seen[n_seen] = f
-                    n_seen += 1
-                    face_sums[f, :] = zero
-                _fold_run(face_sums, f, acc, dt(c - face_ref[f, 1]), dt(r - face_ref[f, 0]))
-                c = end
-        for m in range(n_seen):
-            f = seen[m]
-            r0, c0 = face_ref[f, 0], face_ref[f, 1]
-            face_ref[f, 0] = -1
-            a, b, k, pr, pc, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
-                _run_start(hv, faces, f, v, r0, c0)
-            )
-            # the edge functions' steps per row: ∂d_i/∂y = w_j·x_k − x_j·w_k
-            s_row = (wb * x2 - x1 * wk, wk * x0 - x2 * wa, wa * x1 - x0 * wb)
-            d, q = (d0, d1, d2), (q0, q1, q2)
+                        run = _run_sums(run, dt(t), inv, gx, gy, gz, gu, gv, zero, mean)
+                    acc = _fold_run(acc, run, col, row)
+            else:  # branch-free over the face's pixels: vector instructions
+                n_px = 0
+                for e in range(first, stop):
+                    col, row, n = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0), grouped[e, 3]
+                    if n > 0:
+                        src = np.uint64((v * h + grouped[e, 1]) * w + grouped[e, 2])
+                        at = np.uint64(n_px)
+                        for j in range(np.uint64(n)):
+                            buf_dc[at + j], buf_dr[at + j] = col + dt(j), row
+                            buf_g0[at + j] = grad_rgb[src + j, 0]
+                            buf_g1[at + j] = grad_rgb[src + j, 1]
+                            buf_g2[at + j] = grad_rgb[src + j, 2]
+                        n_px += n
+                    else:  # a silhouette correction
+                        qc = -n
+                        buf_dc[n_px], buf_dr[n_px] = col, row
+                        buf_g0[n_px], buf_g1[n_px] = corr[qc, 0], corr[qc, 1]
+                        buf_g2[n_px] = corr[qc, 2]
+                        n_px += 1
+                while n_px % LANES:
+                    buf_dc[n_px] = buf_dr[n_px] = buf_g0[n_px] = buf_g1[n_px] = buf_g2[n_px] = zero
+                    n_px += 1
+                for i in range(np.uint64(n_px)):
+                    dc, dr = buf_dc[i], buf_dr[i]
+                    inv, x, y, z, nx, ny, nz, length_m, length, s = _face_pixel(
+                        dc, dr, d, q, s_row, pn, pp, ex, ey, ez
+                    )
+                    ar, ag, ab = _face_albedo(has_colors, gray, pa, dc, dr, inv)
+                    gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
+                        mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
+                        buf_g0[i], buf_g1[i], buf_g2[i], zero, zero, zero,
+                    )  # fmt: skip
+                    mean = gx * x + gy * y + gz * z
+                    if has_colors:
+                        mean += ga0 * ar + ga1 * ag + ga2 * ab
+                    glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
+                    acc = _face_sums(acc, dc, dr, inv, gx, gy, gz, ga0, ga1, ga2, mean)
+            for j in range(FACE_SUMS):
+                sums[0, j] = acc[j]
             # e_i = (∂L/∂b_i − m)/s per pixel, summed plain, Δc- and Δr-weighted (slot 6: m)
-            ms = (face_sums[f, 18], face_sums[f, 19], face_sums[f, 20])
-            ea = _corner_sums(normals, tn, a, face_sums, f, 0)
-            eb = _corner_sums(normals, tn, b, face_sums, f, 0)
-            ek = _corner_sums(normals, tn, k, face_sums, f, 0)
+            ms = (sums[0, 18], sums[0, 19], sums[0, 20])
+            ea = _corner_sums(normals, tn, a, sums, 0, 0)
+            eb = _corner_sums(normals, tn, b, sums, 0, 0)
+            ek = _corner_sums(normals, tn, k, sums, 0, 0)
             if has_colors:
-                ca = _corner_sums(colors, tc, a, face_sums, f, 3)
-                cb = _corner_sums(colors, tc, b, face_sums, f, 3)
-                ck = _corner_sums(colors, tc, k, face_sums, f, 3)
+                ca = _corner_sums(colors, tc, a, sums, 0, 3)
+                cb = _corner_sums(colors, tc, b, sums, 0, 3)
+                ck = _corner_sums(colors, tc, k, sums, 0, 3)
                 ea = (ea[0] + ca[0], ea[1] + ca[1], ea[2] + ca[2])
                 eb = (eb[0] + cb[0], eb[1] + cb[1], eb[2] + cb[2])
                 ek = (ek[0] + ck[0], ek[1] + ck[1], ek[2] + ck[2])
-                _scatter_face_plane(grad_colors, tc, a, b, k, d, q, s_row, face_sums, f, 3)
+                _scatter_face_plane(grad_colors, tc, a, b, k, d, q, s_row, sums, 0, 3)
             elif textured:
-                ea = _add_uv_sums(ea, uvs, uv_faces[f, 0], face_sums, f)
-                eb = _add_uv_sums(eb, uvs, uv_faces[f, 1], face_sums, f)
-                ek = _add_uv_sums(ek, uvs, uv_faces[f, 2], face_sums, f)
+                ea = _add_uv_sums(ea, uvs, uv_faces[f, 0], sums, 0)
+                eb = _add_uv_sums(eb, uvs, uv_faces[f, 1], sums, 0)
+                ek = _add_uv_sums(ek, uvs, uv_faces[f, 2], sums, 0)
             ea = (ea[0] - ms[0], ea[1] - ms[1], ea[2] - ms[2])
             eb = (eb[0] - ms[0], eb[1] - ms[1], eb[2] - ms[2])
             ek = (ek[0] - ms[0], ek[1] - ms[1], ek[2] - ms[2])
-            _scatter_face_plane(grad_normals, tn, a, b, k, d, q, s_row, face_sums, f, 0)
+            _scatter_face_plane(grad_normals, tn, a, b, k, d, q, s_row, sums, 0, 0)
             _face_bary_backward(
                 grad_hv, v, (a, b, k), pr, pc, (x0, x1, x2), (y0, y1, y2), (wa, wb, wk),
                 (ea, eb, ek),
             )  # fmt: skip
-        n_seen = 0
         grad_light[tl, 0] += glx
         grad_light[tl, 1] += gly
         grad_light[tl, 2] += glz
