@@ -2167,7 +2167,7 @@ def _render_backward(
     grouped = np.empty((n_entries, 4), np.int32)
     count = np.zeros(n_faces, np.int64)  # per face of the view: its entries, then its end
     seen = np.empty(n_faces, np.int64)  # the faces of the view, in pixel order
-    # a face's pixels, padded with zero gradients to whole LANES (no scalar tail)
+    # a face's pixels, padded with zero gradients to whole LANES (see below)
     n_buf = n_entries + LANES
     buf_dc, buf_dr = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g0, buf_g1 = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
@@ -2331,7 +2331,9 @@ def _render_backward(
                         buf_g0[n_px], buf_g1[n_px] = corr[qc, 0], corr[qc, 1]
                         buf_g2[n_px] = corr[qc, 2]
                         n_px += 1
-                while n_px % LANES:
+                # a tail of 2 or more pixels is padded to a whole vector (the zero gradients add
+                # nothing); one pixel is cheaper alone
+                while n_px % LANES > 1:
                     buf_dc[n_px] = buf_dr[n_px] = buf_g0[n_px] = buf_g1[n_px] = buf_g2[n_px] = zero
                     n_px += 1
                 for i in range(np.uint64(n_px)):
