@@ -57,7 +57,10 @@ import math
 
 import numpy as np
 import torch
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from torch import Tensor
 
 from . import buffers
@@ -86,6 +89,39 @@ def _floor(x):
     """⌊x⌋ as an int for finite |x| < 2⁶³."""
     i = int(x)
     return i - 1 if x < i else i
+
+
+@intrinsic
+def _prefetch(typingctx, arr, row):
+    """Hint the CPU to bring row `row` of the C-contiguous array arr into its caches (LLVM's
+    prefetch: read, high locality); no effect on values. For gathers whose addresses are known
+    a few steps ahead, which the hardware prefetcher does not follow."""
+    if not isinstance(arr, types.Array) or not isinstance(row, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        arr_type = signature.args[0]
+        array = context.make_array(arr_type)(context, builder, args[0])
+        index = context.cast(builder, args[1], signature.args[1], types.intp)
+        zero = context.get_constant(types.intp, 0)
+        ptr = cgutils.get_item_pointer2(
+            context, builder, array.data, cgutils.unpack_tuple(builder, array.shape),
+            cgutils.unpack_tuple(builder, array.strides), arr_type.layout,
+            [index] + [zero] * (arr_type.ndim - 1), wraparound=False, boundscheck=False,
+        )  # fmt: skip
+        byte_ptr = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn_type = ir.FunctionType(ir.VoidType(), [byte_ptr, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fn_type, "llvm.prefetch.p0i8")
+        builder.call(fn, [builder.bitcast(ptr, byte_ptr), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return types.void(arr, row), codegen
+
+
+PREFETCH_AHEAD = 4
+"""Entries (runs, silhouette pairs) ahead whose image gradient the render's backward
+prefetches."""
 
 
 @njit(cache=True)
@@ -2034,6 +2070,18 @@ def _fold_run(acc, run, col, row):
 
 
 @njit(cache=True, inline="always")
+def _prefetch_run(grad_rgb, grouped, e, n_ent, row0, w):
+    """Prefetch the image gradient grad_rgb (B·H·W, 3) of the first and last pixel of entry e
+    of grouped (rows: face, row, column, length; a run when its length is positive) of the
+    view whose first image row is row0, when e < n_ent. The faces' gathers of the gradient
+    would otherwise wait on memory (the image's rows are taken out of order)."""
+    e = min(e, n_ent - 1)
+    p = (row0 + grouped[e, 1]) * w + grouped[e, 2]
+    _prefetch(grad_rgb, p)
+    _prefetch(grad_rgb, p + max(grouped[e, 3], 1) - 1)
+
+
+@njit(cache=True, inline="always")
 def _corner_sums(table, t, row, sums, f, j0):
     """(E, E_c, E_r) of a face's corner through table (B|1,V,3) row t: the sums over the
     face's pixels (:data:`FACE_SUMS`) of its value · the gradient of quantities j0..j0+2 (/s),
@@ -2128,6 +2176,9 @@ def _render_backward(
     corr_pixel = np.empty(2 * n_pairs, np.int64)
     corr = np.empty((2 * n_pairs, 3), hv.dtype)
     for m in range(n_pairs):
+        ahead = min(m + PREFETCH_AHEAD, n_pairs - 1)  # (their gradients are gathers too)
+        _prefetch(grad_rgb, pairs[ahead, 0])
+        _prefetch(grad_rgb, pairs[ahead, 1])
         t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing(
             flat_proj, pairs, m, w, hw
         )
@@ -2165,7 +2216,8 @@ def _render_backward(
     n_entries = hw + n_corr
     entries = np.empty((n_entries, 4), np.int32)
     grouped = np.empty((n_entries, 4), np.int32)
-    count = np.zeros(n_faces, np.int64)  # per face of the view: its entries, then its end
+    # per face of the view: its entries, then its end (int32: in the L1 cache at 10k faces)
+    count = np.zeros(n_faces, np.int32)
     seen = np.empty(n_faces, np.int64)  # the faces of the view, in pixel order
     # a face's pixels, padded with zero gradients to whole LANES (see below)
     n_buf = n_entries + LANES
@@ -2259,6 +2311,7 @@ def _render_backward(
                 )
                 sum_q, sum_r = q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2]
                 for e in range(first, stop):  # run by run: its planes, shifted to its start
+                    _prefetch_run(grad_rgb, grouped, e + PREFETCH_AHEAD, n_ent, v * h, w)
                     col, row = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0)
                     n, p = grouped[e, 3], (v * h + grouped[e, 1]) * w + grouped[e, 2]
                     e_run = (
@@ -2315,6 +2368,7 @@ def _render_backward(
             else:  # branch-free over the face's pixels: vector instructions
                 n_px = 0
                 for e in range(first, stop):
+                    _prefetch_run(grad_rgb, grouped, e + PREFETCH_AHEAD, n_ent, v * h, w)
                     col, row, n = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0), grouped[e, 3]
                     if n > 0:
                         src = np.uint64((v * h + grouped[e, 1]) * w + grouped[e, 2])
