@@ -451,3 +451,29 @@ def test_one_pass_render_of_a_magnified_texture_equals_the_torch_path():
     # most footprints are under a texel: level 0 alone
     footprint = _footprints(v, f, cams, uvs, (8.0, 8.0))
     assert (footprint < 1.0).float().mean() > 0.8
+
+
+def test_prefetch_hint_compiles_for_the_kernels_arrays_and_changes_nothing():
+    """The backward's prefetch hint (an LLVM intrinsic) on 1-D, 2-D and 3-D arrays of the
+    kernels' dtypes, at the first, a middle and the last row: the sums read afterwards are
+    those of NumPy, and the arrays are untouched."""
+    np = pytest.importorskip("numpy")
+    numba = pytest.importorskip("numba")
+    from textmesh4d.render import cpu_kernels
+
+    @numba.njit
+    def prefetch_then_sum(a, rows):
+        for r in rows:
+            cpu_kernels._prefetch(a, r)
+        return a.sum()
+
+    rng = np.random.default_rng(0)
+    rows = np.array([0, 3, 9], dtype=np.int64)
+    for a in (
+        rng.random(10, dtype=np.float32),
+        rng.random((10, 3)),
+        rng.integers(-5, 5, (10, 4, 3)).astype(np.int32),
+    ):
+        before = a.copy()
+        assert prefetch_then_sum(a, rows) == pytest.approx(float(a.sum()))
+        np.testing.assert_array_equal(a, before)
