@@ -296,9 +296,9 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
                     ce = _floor(hi) if hi > c0 - 1 else c0 - 1
             # unsigned indices: numba's negative-index wraparound would keep the chunk scalar
             i = np.uint64(r - row_lo)
-            stop = np.uint64(ce + 1)
             for start in range(cs, ce + 1, LANES):
                 first = np.uint64(start)
+                n_in = np.int32(ce + 1 - start)  # the chunk's columns in the box, against the lane
                 for j in range(np.uint64(LANES)):
                     c = first + j
                     x = xcol[c]
@@ -306,7 +306,8 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
                     key = np.float32(inv)
                     old = best[i, c]
                     hit = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
-                    hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (key > old) & (c < stop)
+                    hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (key > old)
+                    hit = hit & (np.int32(j) < n_in)
                     best[i, c] = key if hit else old
                     fid[i, c] = face if hit else fid[i, c]
 
