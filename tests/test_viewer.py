@@ -156,7 +156,9 @@ def test_view_command_serves_until_stopped(tmp_path):
         assert status == 200 and json.loads(body)["default"] == "flag.glb"
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
+        # generous: once, with the other test worker compiling kernels on both cores, the
+        # exit took longer than 10 s
+        proc.wait(timeout=60)
     assert proc.returncode == 0
 
 
