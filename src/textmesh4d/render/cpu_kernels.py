@@ -2083,39 +2083,40 @@ def _prefetch_run(grad_rgb, grouped, e, n_ent, row0, w):
 
 
 @njit(cache=True, inline="always")
-def _corner_sums(table, t, row, sums, f, j0):
-    """(E, E_c, E_r) of a face's corner through table (B|1,V,3) row t: the sums over the
-    face's pixels (:data:`FACE_SUMS`) of its value · the gradient of quantities j0..j0+2 (/s),
-    plain and Δc-, Δr-weighted."""
+def _corner_sums(table, t, row, sums, j0):
+    """(E, E_c, E_r) of a face's corner through table (B|1,V,3) row t: from the face's sums
+    (:func:`_face_sums`, FACE_SUMS), those of its value · the gradient of quantities
+    j0..j0+2 (/s), plain and Δc-, Δr-weighted."""
     v0, v1, v2 = table[t, row, 0], table[t, row, 1], table[t, row, 2]
     b0, b1, b2 = 3 * j0, 3 * j0 + 3, 3 * j0 + 6
     return (
-        v0 * sums[f, b0] + v1 * sums[f, b1] + v2 * sums[f, b2],
-        v0 * sums[f, b0 + 1] + v1 * sums[f, b1 + 1] + v2 * sums[f, b2 + 1],
-        v0 * sums[f, b0 + 2] + v1 * sums[f, b1 + 2] + v2 * sums[f, b2 + 2],
+        v0 * sums[b0] + v1 * sums[b1] + v2 * sums[b2],
+        v0 * sums[b0 + 1] + v1 * sums[b1 + 1] + v2 * sums[b2 + 1],
+        v0 * sums[b0 + 2] + v1 * sums[b1 + 2] + v2 * sums[b2 + 2],
     )
 
 
 @njit(cache=True, inline="always")
-def _add_uv_sums(ef, uvs, row, sums, f):
+def _add_uv_sums(ef, uvs, row, sums):
     """(E, E_c, E_r) of :func:`_corner_sums` plus the texture coordinates' share (uvs (T,2)
-    row; the uv gradients in the albedo slots 3 and 4)."""
+    row; the uv gradients in the albedo slots 3 and 4 of the face's sums)."""
     u, w = uvs[row, 0], uvs[row, 1]
     return (
-        ef[0] + u * sums[f, 9] + w * sums[f, 12],
-        ef[1] + u * sums[f, 10] + w * sums[f, 13],
-        ef[2] + u * sums[f, 11] + w * sums[f, 14],
+        ef[0] + u * sums[9] + w * sums[12],
+        ef[1] + u * sums[10] + w * sums[13],
+        ef[2] + u * sums[11] + w * sums[14],
     )
 
 
 @njit(cache=True, inline="always")
-def _scatter_face_plane(grad, t, a, b, k, d, q, s_row, sums, f, j0):
-    """grad[t, corner] += Σ over face f's pixels of b_corner·g for the gradient g of
-    quantities j0..j0+2 (/s): b_i·s = d_i + Δc·q_i + Δr·s_i, with the edge functions d (3) at
-    the face's reference pixel and their steps q (3) per column and s_row (3) per row."""
+def _scatter_face_plane(grad, t, a, b, k, d, q, s_row, sums, j0):
+    """grad[t, corner] += Σ over the face's pixels of b_corner·g for the gradient g of
+    quantities j0..j0+2 (/s), from its sums (:func:`_face_sums`): b_i·s = d_i + Δc·q_i +
+    Δr·s_i, with the edge functions d (3) at the face's reference pixel and their steps q (3)
+    per column and s_row (3) per row."""
     for ch in range(3):
         base = 3 * (j0 + ch)
-        g1, gc, gr = sums[f, base], sums[f, base + 1], sums[f, base + 2]
+        g1, gc, gr = sums[base], sums[base + 1], sums[base + 2]
         grad[t, a, ch] += d[0] * g1 + q[0] * gc + s_row[0] * gr
         grad[t, b, ch] += d[1] * g1 + q[1] * gc + s_row[1] * gr
         grad[t, k, ch] += d[2] * g1 + q[2] * gc + s_row[2] * gr
@@ -2225,7 +2226,6 @@ def _render_backward(
     buf_dc, buf_dr = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g0, buf_g1 = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g2 = np.empty(n_buf, hv.dtype)
-    sums = np.empty((1, FACE_SUMS), hv.dtype)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2242,11 +2242,8 @@ def _render_backward(
                 if f < 0:
                     if want_bg:  # the silhouette corrections are added below
                         p = (v * h + r) * w + c
-                        grad_background[p, 0], grad_background[p, 1] = (
-                            grad_rgb[p, 0],
-                            grad_rgb[p, 1],
-                        )
-                        grad_background[p, 2] = grad_rgb[p, 2]
+                        for ch in range(3):
+                            grad_background[p, ch] = grad_rgb[p, ch]
                     c += 1
                     continue
                 end = c + 1
@@ -2406,29 +2403,27 @@ def _render_backward(
                         mean += ga0 * ar + ga1 * ag + ga2 * ab
                     glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
                     acc = _face_sums(acc, dc, dr, inv, gx, gy, gz, ga0, ga1, ga2, mean)
-            for j in range(FACE_SUMS):
-                sums[0, j] = acc[j]
             # e_i = (∂L/∂b_i − m)/s per pixel, summed plain, Δc- and Δr-weighted (slot 6: m)
-            ms = (sums[0, 18], sums[0, 19], sums[0, 20])
-            ea = _corner_sums(normals, tn, a, sums, 0, 0)
-            eb = _corner_sums(normals, tn, b, sums, 0, 0)
-            ek = _corner_sums(normals, tn, k, sums, 0, 0)
+            ms = (acc[18], acc[19], acc[20])
+            ea = _corner_sums(normals, tn, a, acc, 0)
+            eb = _corner_sums(normals, tn, b, acc, 0)
+            ek = _corner_sums(normals, tn, k, acc, 0)
             if has_colors:
-                ca = _corner_sums(colors, tc, a, sums, 0, 3)
-                cb = _corner_sums(colors, tc, b, sums, 0, 3)
-                ck = _corner_sums(colors, tc, k, sums, 0, 3)
+                ca = _corner_sums(colors, tc, a, acc, 3)
+                cb = _corner_sums(colors, tc, b, acc, 3)
+                ck = _corner_sums(colors, tc, k, acc, 3)
                 ea = (ea[0] + ca[0], ea[1] + ca[1], ea[2] + ca[2])
                 eb = (eb[0] + cb[0], eb[1] + cb[1], eb[2] + cb[2])
                 ek = (ek[0] + ck[0], ek[1] + ck[1], ek[2] + ck[2])
-                _scatter_face_plane(grad_colors, tc, a, b, k, d, q, s_row, sums, 0, 3)
+                _scatter_face_plane(grad_colors, tc, a, b, k, d, q, s_row, acc, 3)
             elif textured:
-                ea = _add_uv_sums(ea, uvs, uv_faces[f, 0], sums, 0)
-                eb = _add_uv_sums(eb, uvs, uv_faces[f, 1], sums, 0)
-                ek = _add_uv_sums(ek, uvs, uv_faces[f, 2], sums, 0)
+                ea = _add_uv_sums(ea, uvs, uv_faces[f, 0], acc)
+                eb = _add_uv_sums(eb, uvs, uv_faces[f, 1], acc)
+                ek = _add_uv_sums(ek, uvs, uv_faces[f, 2], acc)
             ea = (ea[0] - ms[0], ea[1] - ms[1], ea[2] - ms[2])
             eb = (eb[0] - ms[0], eb[1] - ms[1], eb[2] - ms[2])
             ek = (ek[0] - ms[0], ek[1] - ms[1], ek[2] - ms[2])
-            _scatter_face_plane(grad_normals, tn, a, b, k, d, q, s_row, sums, 0, 0)
+            _scatter_face_plane(grad_normals, tn, a, b, k, d, q, s_row, acc, 0)
             _face_bary_backward(
                 grad_hv, v, (a, b, k), pr, pc, (x0, x1, x2), (y0, y1, y2), (wa, wb, wk),
                 (ea, eb, ek),
