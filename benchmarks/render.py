@@ -10,6 +10,10 @@ antialiasing on) it measures per frame
 - peak memory: the worker process's peak resident memory above what it held before (CPU),
   or ``torch.cuda.max_memory_allocated`` (CUDA);
 
+Ours renders as a training loop does: every call passes the same ``RenderBuffers``, so the
+images go into the memory of the previous call's (``--fresh-buffers``: fresh memory every
+call, whose pages the system zeroes first).
+
 Times on CPU are the worker's CPU time (``time.process_time``, one thread by default), so
 other load on a shared machine does not inflate them; on CUDA, wall time after a sync.
 And, when ``deodr`` imports, DEODR's ``Scene3D.render`` / ``render_backward`` on the same
@@ -27,6 +31,7 @@ whose neighbours steal time in bursts, the fastest run is the stable statistic.
     python benchmarks/render.py --device cuda    # CUDA, when present
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
     python benchmarks/render.py --cull-backfaces # ours without faces seen from behind, as DEODR
+    python benchmarks/render.py --fresh-buffers  # ours without a RenderBuffers pool
     python benchmarks/render.py --texture 256    # ours textured (mip-mapped 256² texture, gradients
                                                  # w.r.t. vertices and texels); no DEODR column
 """
@@ -96,6 +101,7 @@ def _worker(
     backend: str = "auto",
     cull: bool = False,
     texture: int = 0,
+    fresh: bool = False,
 ) -> dict:
     import torch
 
@@ -108,9 +114,11 @@ def _worker(
     # on CPU the worker's own CPU time: other load on a shared machine does not count
     clock = time.perf_counter if device.startswith("cuda") else time.process_time
     if method == "ours":
-        from textmesh4d.render import render
+        from textmesh4d.render import RenderBuffers, render
 
         options = {"shading": "lambert", "cull_backfaces": cull, "backend": backend}
+        if not fresh:
+            options["buffers"] = RenderBuffers()
         # the albedo, with a gradient in forward_backward: vertex colors or a texture
         albedo_arg, albedo = "vertex_colors", colors
         if texture:
@@ -187,6 +195,7 @@ def _worker(
         "backend": backend if method == "ours" else "deodr",
         "cull_backfaces": cull if method == "ours" else True,
         "texture": texture if method == "ours" else 0,
+        "buffers": ("fresh" if fresh else "pool") if method == "ours" else None,
         "peak_mib": peak,
     }
 
@@ -203,7 +212,7 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
     ]
     cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
     cmd += ["--backend", args.backend] + (["--cull-backfaces"] if args.cull_backfaces else [])
-    cmd += ["--texture", str(args.texture)]
+    cmd += ["--texture", str(args.texture)] + (["--fresh-buffers"] if args.fresh_buffers else [])
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -277,6 +286,11 @@ def main(argv: list[str] | None = None) -> int:
         help="ours with a random N×N texture (mip-mapped; gradients w.r.t. vertices and "
         "texels) instead of vertex colors; DEODR is then not run (no texture gradients)",
     )
+    parser.add_argument(
+        "--fresh-buffers",
+        action="store_true",
+        help="ours without a RenderBuffers pool: every call's images on fresh memory",
+    )
     parser.add_argument("--no-deodr", action="store_true", help="skip DEODR even when installed")
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -297,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.backend,
                     args.cull_backfaces,
                     args.texture,
+                    args.fresh_buffers,
                 )
             )
         )
@@ -329,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.threads} thread(s), device {args.device}, backend {args.backend}, "
           f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}, "
           f"{f'{args.texture}² texture' if args.texture else 'vertex colors'}, "
+          f"{'fresh images' if args.fresh_buffers else 'images from a RenderBuffers pool'}, "
           f"{args.stat} of {args.repeats} runs, best of {args.rounds} round(s)")  # fmt: skip
     print(header)
     print("-" * len(header))
@@ -387,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
                 "backend": args.backend,
                 "cull_backfaces": args.cull_backfaces,
                 "texture": args.texture,
+                "buffers": "fresh" if args.fresh_buffers else "pool",
                 "stat": args.stat,
                 "repeats": args.repeats,
                 "rounds": args.rounds,

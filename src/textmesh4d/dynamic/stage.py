@@ -41,7 +41,7 @@ from textmesh4d.geometry.poisson import PoissonSolver
 from textmesh4d.geometry.regularizers import ArapRegularizer, dof_loss, gsr_loss, smoothness_loss
 from textmesh4d.geometry.sampling import sample_surface
 from textmesh4d.guidance.base import Guidance, GuidanceInput, GuidanceOutput
-from textmesh4d.render import Cameras, render
+from textmesh4d.render import Cameras, RenderBuffers, render
 
 log = logging.getLogger(__name__)
 
@@ -177,6 +177,8 @@ class DynamicStage:
         cfg = self.config
         device = mesh.vertices.device
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
+        # each step's images go into the memory of the last step's (CPU; no fresh pages)
+        self.render_buffers = RenderBuffers()
         self.solver: PoissonSolver | None = None
         self.field: JacobianDeformationField | None = None
         self.vertex_offsets: Tensor | None = None
@@ -387,6 +389,7 @@ class DynamicStage:
             background=cfg.background,
             shading=cfg.shading,
             antialias=cfg.antialias,
+            buffers=self.render_buffers,
         )
         h, w = out.rgb.shape[1:3]
         rgb = out.rgb.reshape(b, length, h, w, 3)

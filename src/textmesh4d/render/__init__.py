@@ -16,6 +16,7 @@ _EXPORTS = {
     "Cameras": "camera",
     "render": "renderer",
     "RenderOutput": "renderer",
+    "RenderBuffers": "buffers",
 }
 
 __getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

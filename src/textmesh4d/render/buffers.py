@@ -15,12 +15,19 @@ The tensor owns its mapping (through a NumPy array whose base is the :class:`mma
 the memory is unmapped when the tensor and every view of it are freed. Its contents start
 as zeros, but callers must not rely on that (the fallback is uninitialised). Tensors made
 here cannot be resized in place (``resize_``), like any tensor made from a NumPy array.
+
+Fresh memory still costs the kernel's zeroing of every page at first write (about 0.8 ms
+per 512² view of rgb, alpha and face ids). A loop that renders batches of one size can
+keep a :class:`RenderBuffers` and pass it to every ``render`` call: the images' memory then
+goes back to it when their tensors are freed and the next call writes into it.
 """
 
 from __future__ import annotations
 
 import mmap
 import sys
+import threading
+import weakref
 
 import numpy as np
 import torch
@@ -79,3 +86,95 @@ def empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     if raw is None:
         return torch.empty(shape, dtype=dtype)
     return torch.from_numpy(raw.view(np_dtype).reshape(shape))
+
+
+def _block(nbytes: int) -> np.ndarray:
+    """A uint8 array of nbytes: on huge pages where the system allows it, else ordinary."""
+    raw = _huge_page_array(nbytes) if sys.platform.startswith("linux") else None
+    return np.empty(nbytes, np.uint8) if raw is None else raw
+
+
+class RenderBuffers:
+    """Memory for large output images, reused from one render call to the next.
+
+    ``render(..., buffers=pool)`` takes its rgb, alpha and face-id images from the pool.
+    When every tensor on an image's memory is gone (the caller's, its views and what
+    autograd saved for backward), the memory returns to the pool, and a later image of the
+    same byte size is written into it instead of into fresh pages. Nothing still referenced
+    is ever handed out again. A training loop holds the previous step's images while it
+    renders the next, so the pool then cycles through two sets.
+
+    Example::
+
+        pool = RenderBuffers()
+        for step in range(steps):
+            out = render(vertices, faces, cams, vertex_colors=colors, buffers=pool)
+            loss(out.rgb).backward()
+
+    Only the compiled CPU render uses it (the PyTorch and nvdiffrast paths allocate through
+    PyTorch), and only for tensors of at least :data:`HUGE_PAGE_MIN_BYTES`. The contents of a
+    reused image are the previous image's: the render overwrites every pixel. Thread-safe.
+    """
+
+    def __init__(self, max_free_bytes: int = 2**30) -> None:
+        """max_free_bytes: at most this much unused memory is kept; memory returned beyond it
+        is given back to the system."""
+        if max_free_bytes < 0:
+            raise ValueError(f"max_free_bytes must be >= 0, got {max_free_bytes}")
+        self.max_free_bytes = int(max_free_bytes)
+        self._free: dict[int, list[np.ndarray]] = {}
+        self._free_bytes = 0
+        self._lock = threading.Lock()
+        self.allocated = 0
+        """Blocks taken from the system so far."""
+        self.reused = 0
+        """Tensors served from returned memory so far."""
+
+    @property
+    def free_bytes(self) -> int:
+        """Bytes of returned memory the pool holds now."""
+        return self._free_bytes
+
+    def empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        """An uninitialised contiguous CPU tensor of shape and dtype, from returned memory of
+        its byte size when there is some (see the class docstring), else as :func:`empty`."""
+        n = 1
+        for s in shape:
+            n *= int(s)
+        np_dtype = _TORCH_TO_NUMPY.get(dtype)
+        nbytes = 0 if np_dtype is None else n * np.dtype(np_dtype).itemsize
+        if nbytes < HUGE_PAGE_MIN_BYTES:
+            return empty(shape, dtype)
+        with self._lock:
+            blocks = self._free.get(nbytes)
+            raw = blocks.pop() if blocks else None
+            if raw is not None:
+                self._free_bytes -= nbytes
+                self.reused += 1
+        if raw is None:
+            raw = _block(nbytes)
+            with self._lock:
+                self.allocated += 1
+        array = raw.view(np_dtype).reshape(shape)
+        # torch holds this array until the tensor's storage is freed: its end frees the block
+        weakref.finalize(array, _return_block, weakref.ref(self), raw).atexit = False
+        return torch.from_numpy(array)
+
+    def clear(self) -> None:
+        """Give all returned memory back to the system (images still in use are not affected)."""
+        with self._lock:
+            self._free.clear()
+            self._free_bytes = 0
+
+    def _take_back(self, raw: np.ndarray) -> None:
+        with self._lock:
+            if self._free_bytes + raw.nbytes > self.max_free_bytes:
+                return  # dropped: unmapped once nothing refers to it
+            self._free.setdefault(raw.nbytes, []).append(raw)
+            self._free_bytes += raw.nbytes
+
+
+def _return_block(pool_ref: weakref.ref, raw: np.ndarray) -> None:
+    pool = pool_ref()
+    if pool is not None:
+        pool._take_back(raw)

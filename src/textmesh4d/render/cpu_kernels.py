@@ -2445,15 +2445,15 @@ class RenderPass(torch.autograd.Function):
     (B|1,V,3) and eye (B,3) (the facing test), uvs (T,2) and uv_faces (F,3) long (0 rows:
     no texture), levels (L,3) long and tex_size (2,) (W, H) of ``rasterizer.mip_levels``,
     consts (5,) near, far, 1/far, 1/near, cull, shade (3,) float64 mode, gray, ambient,
-    resolution (H, W), antialias, max_walk → rgb (B,H,W,3), alpha (B,H,W,1), face_id
-    (B,H,W) int32 (not differentiable). The albedo: vertex colors, else the texture, else
-    the constant gray.
+    resolution (H, W), antialias, max_walk, pool (a :class:`.buffers.RenderBuffers` for the
+    images, or None) → rgb (B,H,W,3), alpha (B,H,W,1), face_id (B,H,W) int32 (not
+    differentiable). The albedo: vertex colors, else the texture, else the constant gray.
     """
 
     @staticmethod
     def forward(
         ctx, hv, normals, colors, light, background, texels, faces, topology, points, eye, uvs,
-        uv_faces, levels, tex_size, consts, shade, resolution, antialias, max_walk,
+        uv_faces, levels, tex_size, consts, shade, resolution, antialias, max_walk, pool,
     ):  # fmt: skip
         dt = hv.dtype
         b = hv.shape[0]
@@ -2463,10 +2463,12 @@ class RenderPass(torch.autograd.Function):
             for t in (hv, normals, colors, points, eye, light, texels, uvs, tex_size)
         ]
         index = [t.contiguous() for t in (faces, topology, uv_faces, levels)]
-        # fresh images of a batch are large: on huge pages they fault 512× less often
-        rgb = buffers.empty((b * h * w, 3), dt)
-        alpha = buffers.empty((b * h * w,), dt)
-        face_id = buffers.empty((b, h, w), torch.int32)
+        # images of a batch are large: from the caller's pool (no fresh pages to zero), or
+        # fresh on huge pages (they fault 512× less often)
+        new = buffers.empty if pool is None else pool.empty
+        rgb = new((b * h * w, 3), dt)
+        alpha = new((b * h * w,), dt)
+        face_id = new((b, h, w), torch.int32)
         res = np.array([h, w], dtype=np.int64)
         hv_n, normals_n, colors_n, points_n, eye_n, light_n, texels_n, uvs_n, size_n = (
             t.numpy() for t in tables
@@ -2517,4 +2519,4 @@ class RenderPass(torch.autograd.Function):
         )  # fmt: skip
         out = [t if need[i] else None for i, t in zip((1, 2, 3, 5), grads, strict=True)]
         bg = grad_bg.reshape(*face_id.shape, 3) if need[4] else None
-        return grad_hv, out[0], out[1], out[2], bg, out[3], *([None] * 13)
+        return grad_hv, out[0], out[1], out[2], bg, out[3], *([None] * 14)

@@ -19,6 +19,7 @@ from torch import Tensor
 from textmesh4d.errors import RenderError
 from textmesh4d.render import nvdiffrast_backend
 from textmesh4d.render import rasterizer as raster
+from textmesh4d.render.buffers import RenderBuffers
 from textmesh4d.render.camera import Cameras
 from textmesh4d.render.rasterizer import Backend, Fragments, interpolate_fragments
 from textmesh4d.render.shading import SHADING_MODES, lambert, normal_color, vertex_normals
@@ -112,6 +113,7 @@ def render(
     antialias: bool = True,
     cull_backfaces: bool = False,
     backend: Backend = "auto",
+    buffers: RenderBuffers | None = None,
 ) -> RenderOutput:
     """Render a triangle mesh from B cameras.
 
@@ -135,9 +137,15 @@ def render(
     backend: ``"auto"`` uses nvdiffrast for CUDA tensors when it imports, the compiled CPU
     kernels (numba) for CPU tensors when numba imports, and the PyTorch rasterizer
     otherwise; ``"torch"`` or ``"numba"`` force our PyTorch or compiled CPU path.
+
+    buffers: a :class:`~textmesh4d.render.RenderBuffers` that a loop passes to each of its
+    calls: the compiled CPU path then writes its images into the memory of earlier images
+    that are no longer referenced, instead of fresh pages (about 0.8 ms per 512² view).
     """
     if not isinstance(cameras, Cameras):
         raise RenderError(f"cameras must be a Cameras batch, got {type(cameras).__name__}")
+    if buffers is not None and not isinstance(buffers, RenderBuffers):
+        raise RenderError(f"buffers must be a RenderBuffers, got {type(buffers).__name__}")
     if shading not in SHADING_MODES:
         raise RenderError(f"unknown shading {shading!r} (one of {', '.join(SHADING_MODES)})")
     if not isinstance(vertices, Tensor) or not vertices.is_floating_point():
@@ -186,7 +194,7 @@ def render(
         raster.check_face_indices(faces, verts.shape[1])
         rgb, alpha, geometry = _render_compiled(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-            cull_backfaces, textured,
+            cull_backfaces, textured, buffers,
         )  # fmt: skip
     else:
         rgb, alpha, geometry = _render_fragments(
@@ -219,6 +227,7 @@ def _render_compiled(
     antialias,
     cull,
     textured,
+    pool,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
     """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
     (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
@@ -254,6 +263,7 @@ def _render_compiled(
         (h, w),
         antialias,
         raster.MAX_WALK,
+        pool,
     )
 
     def geometry() -> tuple[Tensor, Tensor, Tensor]:
