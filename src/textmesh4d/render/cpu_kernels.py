@@ -1737,6 +1737,47 @@ def _run_albedo(has_colors, gray, pa, t, inv):
     return gray, gray, gray
 
 
+@njit(cache=True, inline="always")
+def _lane_color(mode, t, s0, s1, z0, z1, pn, pp, pa, has_colors, gray, ambient, light, eye):
+    """(depth, r, g, b) at step t of a run, as :func:`_run_pixel`, :func:`_run_albedo` and
+    :func:`_shade_color` give them, with fewer operations: the run's planes pn, pp, pa
+    (:func:`_plane3`), the sums' planes ``Σd_i + t·Σq_i = s0 + t·s1`` and
+    ``Σ(d_i + t·q_i)·w_i = z0 + t·z1`` (depth = that over the first), light (lx, ly, lz),
+    eye (ex, ey, ez). Called with a literal mode, so each caller's loop keeps only its mode.
+
+    The normal's numerator X (the interpolated normal x = X/σ, σ = s0 + t·s1) needs no
+    division: n = x / max(|x|, ε) = sign(σ)·X / max(|X|, ε·|σ|). Nor does the facing test:
+    ``x·(eye − p) = (X·(σ·eye − P)) / σ²`` (P the point plane's numerator) has the sign of
+    ``X·(σ·eye − P)``.
+    """
+    one = type(t)(1.0)
+    sig = s0 + t * s1
+    inv = one / sig
+    depth = (z0 + t * z1) * inv
+    if has_colors:
+        ar, ag, ab = pa[0] + t * pa[1], pa[2] + t * pa[3], pa[4] + t * pa[5]
+        k = inv
+    else:
+        ar, ag, ab, k = gray, gray, gray, one
+    if mode == 0:
+        return depth, ar * k, ag * k, ab * k
+    xx, xy, xz = pn[0] + t * pn[1], pn[2] + t * pn[3], pn[4] + t * pn[5]
+    m = max(math.sqrt(xx * xx + xy * xy + xz * xz), type(t)(1e-20) * abs(sig))
+    if mode == 2:
+        half = type(t)(0.5)
+        f = (one if sig > 0 else -one) / m * half
+        return depth, xx * f + half, xy * f + half, xz * f + half
+    lx, ly, lz = light
+    ex, ey, ez = eye
+    px, py, pz = pp[0] + t * pp[1], pp[2] + t * pp[3], pp[4] + t * pp[5]
+    dot = xx * (ex * sig - px) + xy * (ey * sig - py) + xz * (ez * sig - pz)
+    # s·(n·l): s = −1 where n faces away from the eye, n·l = sign(σ)·(X·l)/m
+    d = (xx * lx + xy * ly + xz * lz) / m
+    d = -d if (dot < 0) != (sig < 0) else d
+    scale = k * (ambient + (one - ambient) * max(d, type(t)(0.0)))
+    return depth, ar * scale, ag * scale, ab * scale
+
+
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
 def _shade_band(
     v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels, levels,
@@ -1759,16 +1800,41 @@ def _shade_band(
     has_colors = colors.shape[0] > 0
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
+    light, eye, far = (lx, ly, lz), (ex, ey, ez), dt(np.inf)
+    # one background color per view (a broadcast (3,) color): no image reads
+    const_bg = background.strides[1] == 0 and background.strides[2] == 0
     for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
         c = 0
         while c < w:
             f = fid[r - row_lo, c]
-            if f < 0:
-                p = (v * h + r) * w + c
-                face_id[v, r, c], depth[r, c] = -1, np.inf
-                rgb[p, 0], rgb[p, 1] = background[v, r, c, 0], background[v, r, c, 1]
-                rgb[p, 2], alpha[p] = background[v, r, c, 2], 0.0
-                c += 1
+            if f < 0:  # a stretch of empty pixels: the background, one loop per image
+                end = c + 1
+                while end < w and fid[r - row_lo, end] < 0:
+                    end += 1
+                # unsigned indices: no wraparound selects, so the loops become vector stores
+                lo, hi, row_px = np.uint64(c), np.uint64(end), np.uint64((v * h + r) * w)
+                vv, rr = np.uint64(v), np.uint64(r)
+                for cc in range(lo, hi):
+                    face_id[vv, rr, cc] = -1
+                for cc in range(lo, hi):
+                    depth[rr, cc] = far
+                for cc in range(lo, hi):
+                    alpha[row_px + cc] = 0.0
+                if const_bg:
+                    g0, g1, g2 = (
+                        background[v, r, 0, 0],
+                        background[v, r, 0, 1],
+                        background[v, r, 0, 2],
+                    )
+                    for cc in range(lo, hi):
+                        p = row_px + cc
+                        rgb[p, 0], rgb[p, 1], rgb[p, 2] = g0, g1, g2
+                else:
+                    for cc in range(lo, hi):
+                        p = row_px + cc
+                        rgb[p, 0], rgb[p, 1] = background[vv, rr, cc, 0], background[vv, rr, cc, 1]
+                        rgb[p, 2] = background[vv, rr, cc, 2]
+                c = end
                 continue
             # a run of pixels showing face f: attributes are linear along it in the
             # barycentric numerators, set up once per run
@@ -1811,18 +1877,30 @@ def _shade_band(
                 c = end
                 continue
             # SHADE_LANES pixels at a time, branch-free (vector instructions), into buf;
-            # then the run's pixels are copied out
+            # then the run's pixels are copied out. One loop per shading mode (a literal
+            # mode in :func:`_lane_color`): each computes only what its mode needs.
+            s0, s1 = d0 + d1 + d2, q0 + q1 + q2
+            z0, z1 = d0 * wa + d1 * wb + d2 * wk, q0 * wa + q1 * wb + q2 * wk
             for start in range(c, end, SHADE_LANES):
                 t0 = dt(start - c)
-                for j in range(np.uint64(SHADE_LANES)):
-                    t = t0 + dt(j)
-                    inv, b0, b1, b2, _, _, _, nx, ny, nz, _, _, s = _run_pixel(
-                        t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
-                    )
-                    ar, ag, ab = _run_albedo(has_colors, gray, pa, t, inv)
-                    cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
-                    buf[0, j], buf[1, j] = b0 * wa + b1 * wb + b2 * wk, cr
-                    buf[2, j], buf[3, j] = cg, cb
+                if mode == 1:
+                    for j in range(np.uint64(SHADE_LANES)):
+                        buf[0, j], buf[1, j], buf[2, j], buf[3, j] = _lane_color(
+                            1, t0 + dt(j), s0, s1, z0, z1, pn, pp, pa, has_colors, gray,
+                            ambient, light, eye,
+                        )  # fmt: skip
+                elif mode == 0:
+                    for j in range(np.uint64(SHADE_LANES)):
+                        buf[0, j], buf[1, j], buf[2, j], buf[3, j] = _lane_color(
+                            0, t0 + dt(j), s0, s1, z0, z1, pn, pp, pa, has_colors, gray,
+                            ambient, light, eye,
+                        )  # fmt: skip
+                else:
+                    for j in range(np.uint64(SHADE_LANES)):
+                        buf[0, j], buf[1, j], buf[2, j], buf[3, j] = _lane_color(
+                            2, t0 + dt(j), s0, s1, z0, z1, pn, pp, pa, has_colors, gray,
+                            ambient, light, eye,
+                        )  # fmt: skip
                 for j in range(min(SHADE_LANES, end - start)):
                     cc = start + j
                     p = (v * h + r) * w + cc
