@@ -1738,6 +1738,28 @@ def _run_albedo(has_colors, gray, pa, t, inv):
 
 
 @njit(cache=True, inline="always")
+def _row_stretches(ids, v, r, w, starts):
+    """Split row r of view v of ids (B,H,W) into stretches of equal ids (runs of one face, or
+    empty pixels): their first columns into starts (≥ W + 1,) int64, in order, then W after
+    the last; returns their number.
+
+    Without branches (each pixel's column is written at the count so far, which grows where
+    the id changes): a scan that tested each pixel against its run's face would mispredict
+    at every run's end.
+    """
+    n = np.uint64(0)
+    prev = ids[v, r, 0] ^ np.int32(1)  # differs from the first id
+    vv, rr = np.uint64(v), np.uint64(r)
+    for c in range(np.uint64(w)):
+        f = ids[vv, rr, c]
+        starts[n] = c
+        n += np.uint64(f != prev)
+        prev = f
+    starts[n] = w
+    return n
+
+
+@njit(cache=True, inline="always")
 def _lane_color(mode, t, s0, s1, z0, z1, pn, pp, pa, has_colors, gray, ambient, light, eye):
     """(depth, r, g, b) at step t of a run, as :func:`_run_pixel`, :func:`_run_albedo` and
     :func:`_shade_color` give them, with fewer operations: the run's planes pn, pp, pa
@@ -1803,14 +1825,13 @@ def _shade_band(
     light, eye, far = (lx, ly, lz), (ex, ey, ez), dt(np.inf)
     # one background color per view (a broadcast (3,) color): no image reads
     const_bg = background.strides[1] == 0 and background.strides[2] == 0
+    starts = np.empty(w + 1, np.int64)  # a row's stretches (:func:`_row_stretches`)
+    band = fid.reshape((1,) + fid.shape)
     for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
-        c = 0
-        while c < w:
+        for i in range(_row_stretches(band, 0, r - row_lo, w, starts)):
+            c, end = starts[i], starts[i + 1]
             f = fid[r - row_lo, c]
             if f < 0:  # a stretch of empty pixels: the background, one loop per image
-                end = c + 1
-                while end < w and fid[r - row_lo, end] < 0:
-                    end += 1
                 # unsigned indices: no wraparound selects, so the loops become vector stores
                 lo, hi, row_px = np.uint64(c), np.uint64(end), np.uint64((v * h + r) * w)
                 vv, rr = np.uint64(v), np.uint64(r)
@@ -1834,13 +1855,9 @@ def _shade_band(
                         p = row_px + cc
                         rgb[p, 0], rgb[p, 1] = background[vv, rr, cc, 0], background[vv, rr, cc, 1]
                         rgb[p, 2] = background[vv, rr, cc, 2]
-                c = end
                 continue
             # a run of pixels showing face f: attributes are linear along it in the
             # barycentric numerators, set up once per run
-            end = c + 1
-            while end < w and fid[r - row_lo, end] == f:
-                end += 1
             a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = _run_start(
                 hv, faces, f, v, r, c
             )
@@ -1874,7 +1891,6 @@ def _shade_band(
                     cr, cg, cb = _shade_color(mode, ambient, nx, ny, nz, s, lx, ly, lz, ar, ag, ab)
                     p = (v * h + r) * w + cc
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = cr, cg, cb, 1.0
-                c = end
                 continue
             # SHADE_LANES pixels at a time, branch-free (vector instructions), into buf;
             # then the run's pixels are copied out. One loop per shading mode (a literal
@@ -1906,7 +1922,6 @@ def _shade_band(
                     p = (v * h + r) * w + cc
                     face_id[v, r, cc], depth[r, cc] = f, buf[0, j]
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = buf[1, j], buf[2, j], buf[3, j], 1.0
-            c = end
 
 
 @njit(cache=True, error_model="numpy")
@@ -2251,7 +2266,7 @@ def _render_backward(
     proj, _ = _project(hv)
     flat_proj = proj.reshape((-1, 2))
     # silhouettes first: the blend's gradient w.r.t. the edge ends, and w.r.t. the
-    # unblended colors of the near and the far pixel of each pair, merged below in pixel order
+    # unblended colors of the near and the far pixel of each pair, merged below view by view
     n_pairs = pairs.shape[0]
     corr_pixel = np.empty(2 * n_pairs, np.int64)
     corr = np.empty((2 * n_pairs, 3), hv.dtype)
@@ -2281,10 +2296,10 @@ def _render_backward(
         gax, gay, gbx, gby = _crossing_grad(g_t, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy)
         _project_backward(hv, pairs[m, 2], gax, gay, grad_hv)
         _project_backward(hv, pairs[m, 3], gbx, gby, grad_hv)
-    order = np.argsort(corr_pixel, kind="mergesort")
-    next_corr, n_corr = 0, order.shape[0]
+    # the forward lists the pairs view after view, so the corrections need no sort
+    next_corr, n_corr = 0, corr_pixel.shape[0]
     # Per view, its covered pixels are taken face by face: the runs (the pixels of a row
-    # showing one face) and the silhouette corrections of the view are listed in pixel order,
+    # showing one face) in pixel order and the silhouette corrections of the view are listed,
     # grouped by face (a counting sort), and each face's pixels are gathered into flat
     # buffers (column and row from the face's reference pixel, its first, and the image
     # gradient) that one branch-free loop shades again and pushes the gradient through
@@ -2304,6 +2319,7 @@ def _render_backward(
     buf_dc, buf_dr = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g0, buf_g1 = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g2 = np.empty(n_buf, hv.dtype)
+    starts = np.empty(w + 1, np.int64)  # a row's stretches (:func:`_row_stretches`)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2314,19 +2330,15 @@ def _render_backward(
         glx = gly = glz = zero
         n_ent, n_seen = 0, 0
         for r in range(h):
-            c = 0
-            while c < w:
+            for i in range(_row_stretches(face_id, v, r, w, starts)):
+                c, end = starts[i], starts[i + 1]
                 f = face_id[v, r, c]
                 if f < 0:
                     if want_bg:  # the silhouette corrections are added below
-                        p = (v * h + r) * w + c
-                        for ch in range(3):
-                            grad_background[p, ch] = grad_rgb[p, ch]
-                    c += 1
+                        for p in range((v * h + r) * w + c, (v * h + r) * w + end):
+                            for ch in range(3):
+                                grad_background[p, ch] = grad_rgb[p, ch]
                     continue
-                end = c + 1
-                while end < w and face_id[v, r, end] == f:
-                    end += 1
                 if count[f] == 0:
                     seen[n_seen] = f
                     n_seen += 1
@@ -2334,10 +2346,9 @@ def _render_backward(
                 entries[n_ent, 0], entries[n_ent, 1] = f, r
                 entries[n_ent, 2], entries[n_ent, 3] = c, end - c
                 n_ent += 1
-                c = end
         view_end = (v + 1) * hw
-        while next_corr < n_corr and corr_pixel[order[next_corr]] < view_end:
-            qc = order[next_corr]
+        while next_corr < n_corr and corr_pixel[next_corr] < view_end:
+            qc = next_corr
             next_corr += 1
             p = corr_pixel[qc]
             r = (p - v * hw) // w
