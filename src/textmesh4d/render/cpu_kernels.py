@@ -2092,6 +2092,72 @@ def _face_albedo(has_colors, gray, pa, dc, dr, inv):
 
 
 @njit(cache=True, inline="always")
+def _lane_grad(mode, dc, dr, sp, pn, pp, pa, has_colors, gray, ambient, light, eye, g0, g1, g2):
+    """The backward of a face's pixel Δc = dc, Δr = dr from it reference pixel, as
+    :func:`_face_pixel`, :func:`_face_albedo` and :func:`_shade_grad` give it, with fewer
+    operations (the forward's :func:`_lane_color`): its shares of the face sums, already over
+    s (:func:`_face_sums` with 1/s = 1): the normal's (3), the albedo's (3), the mean's (1),
+    and the light's gradient (3), for the image gradient (g0, g1, g2). sp: the plane (value,
+    per column, per row) of s = Σ(d_i + Δc·q_i + Δr·s_i); pn, pp, pa: :func:`_face_plane3`.
+    Called with a literal mode, so each caller's loop keeps only its mode.
+
+    With X the normal's numerator (x = X/s), u = X/m, m = max(|X|, ε·|s|) and σ = sign(s):
+    n = σ·u, and the share of ∂L/∂n, over s, is ``(σ·∂L/∂n − u·(u·σ·∂L/∂n))/m``; the
+    normalization leaves the mean its part only where m is ε·|s| (n then scales with x).
+    """
+    dt = type(dc)
+    zero, one = dt(0.0), dt(1.0)
+    sig = sp[0] + dc * sp[1] + dr * sp[2]
+    inv = one / sig
+    if has_colors:
+        ar = (pa[0] + dc * pa[1] + dr * pa[2]) * inv
+        ag = (pa[3] + dc * pa[4] + dr * pa[5]) * inv
+        ab = (pa[6] + dc * pa[7] + dr * pa[8]) * inv
+    else:
+        ar = ag = ab = gray
+    if mode == 0:  # the albedo: no normal, no light
+        qa0, qa1, qa2 = g0 * inv, g1 * inv, g2 * inv
+        mean = (g0 * ar + g1 * ag + g2 * ab) * inv if has_colors else zero
+        return zero, zero, zero, qa0, qa1, qa2, mean, zero, zero, zero
+    xx = pn[0] + dc * pn[1] + dr * pn[2]
+    xy = pn[3] + dc * pn[4] + dr * pn[5]
+    xz = pn[6] + dc * pn[7] + dr * pn[8]
+    length = math.sqrt(xx * xx + xy * xy + xz * xz)
+    floor = dt(1e-20) * abs(sig)
+    rm = one / max(length, floor)
+    full = length >= floor  # else n scales with x: the mean keeps the normal's part
+    ux, uy, uz = xx * rm, xy * rm, xz * rm
+    if mode == 2:  # n·½ + ½: σ·∂L/∂n = σ·g/2
+        h = dt(0.5) if sig > 0 else dt(-0.5)
+        sx, sy, sz = h * g0, h * g1, h * g2
+        us = ux * sx + uy * sy + uz * sz
+        proj = us if full else zero
+        qx, qy, qz = (sx - ux * proj) * rm, (sy - uy * proj) * rm, (sz - uz * proj) * rm
+        mean = zero if full else us * inv
+        return qx, qy, qz, zero, zero, zero, mean, zero, zero, zero
+    lx, ly, lz = light
+    ex, ey, ez = eye
+    px = pp[0] + dc * pp[1] + dr * pp[2]
+    py = pp[3] + dc * pp[4] + dr * pp[5]
+    pz = pp[6] + dc * pp[7] + dr * pp[8]
+    dot = xx * (ex * sig - px) + xy * (ey * sig - py) + xz * (ez * sig - pz)
+    ul = ux * lx + uy * ly + uz * lz
+    tau = -one if (dot < 0) != (sig < 0) else one  # s·σ: d = s·(n·l) = τ·(u·l)
+    d = tau * ul
+    scale = ambient + (one - ambient) * max(d, zero)
+    qa0, qa1, qa2 = g0 * scale * inv, g1 * scale * inv, g2 * scale * inv
+    # clamp_min passes the gradient at its bound, as PyTorch's
+    ht = tau * (g0 * ar + g1 * ag + g2 * ab) * (one - ambient) if d >= 0 else zero
+    proj = ul if full else zero
+    k = ht * rm
+    qx, qy, qz = (lx - ux * proj) * k, (ly - uy * proj) * k, (lz - uz * proj) * k
+    mean = zero if full else ht * ul
+    if has_colors:
+        mean += (qa0 * ar + qa1 * ag + qa2 * ab) * sig  # ga·a, from the shares ga/s
+    return qx, qy, qz, qa0, qa1, qa2, mean * inv, ht * ux, ht * uy, ht * uz
+
+
+@njit(cache=True, inline="always")
 def _sum3(acc, j, q, dc, dr):
     """acc's sums of quantity j (Σ q, Σ Δc·q, Σ Δr·q) with one pixel's q added."""
     return acc[3 * j] + q, acc[3 * j + 1] + dc * q, acc[3 * j + 2] + dr * q
@@ -2327,6 +2393,7 @@ def _render_backward(
         t_view = min(v, n_tex_views - 1)
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         albedo, ta = (colors, tc) if has_colors else (normals, tn)  # (see _run_planes)
+        light_v, eye_v = (lx, ly, lz), (ex, ey, ez)
         glx = gly = glz = zero
         n_ent, n_seen = 0, 0
         for r in range(h):
@@ -2477,21 +2544,34 @@ def _render_backward(
                 while n_px % LANES > 1:
                     buf_dc[n_px] = buf_dr[n_px] = buf_g0[n_px] = buf_g1[n_px] = buf_g2[n_px] = zero
                     n_px += 1
-                for i in range(np.uint64(n_px)):
-                    dc, dr = buf_dc[i], buf_dr[i]
-                    inv, x, y, z, nx, ny, nz, length_m, length, s = _face_pixel(
-                        dc, dr, d, q, s_row, pn, pp, ex, ey, ez
-                    )
-                    ar, ag, ab = _face_albedo(has_colors, gray, pa, dc, dr, inv)
-                    gx, gy, gz, ga0, ga1, ga2, g_d = _shade_grad(
-                        mode, ambient, nx, ny, nz, length_m, length, s, lx, ly, lz, ar, ag, ab,
-                        buf_g0[i], buf_g1[i], buf_g2[i], zero, zero, zero,
-                    )  # fmt: skip
-                    mean = gx * x + gy * y + gz * z
-                    if has_colors:
-                        mean += ga0 * ar + ga1 * ag + ga2 * ab
-                    glx, gly, glz = glx + g_d * nx, gly + g_d * ny, glz + g_d * nz
-                    acc = _face_sums(acc, dc, dr, inv, gx, gy, gz, ga0, ga1, ga2, mean)
+                # one loop per shading mode (a literal mode in :func:`_lane_grad`)
+                sp = (d0 + d1 + d2, q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2])
+                one = dt(1.0)
+                if mode == 1:
+                    for i in range(np.uint64(n_px)):
+                        dc, dr = buf_dc[i], buf_dr[i]
+                        qx, qy, qz, qa0, qa1, qa2, qm, gl0, gl1, gl2 = _lane_grad(
+                            1, dc, dr, sp, pn, pp, pa, has_colors, gray, ambient, light_v, eye_v,
+                            buf_g0[i], buf_g1[i], buf_g2[i],
+                        )  # fmt: skip
+                        glx, gly, glz = glx + gl0, gly + gl1, glz + gl2
+                        acc = _face_sums(acc, dc, dr, one, qx, qy, qz, qa0, qa1, qa2, qm)
+                elif mode == 0:
+                    for i in range(np.uint64(n_px)):
+                        dc, dr = buf_dc[i], buf_dr[i]
+                        qx, qy, qz, qa0, qa1, qa2, qm, _, _, _ = _lane_grad(
+                            0, dc, dr, sp, pn, pp, pa, has_colors, gray, ambient, light_v, eye_v,
+                            buf_g0[i], buf_g1[i], buf_g2[i],
+                        )  # fmt: skip
+                        acc = _face_sums(acc, dc, dr, one, qx, qy, qz, qa0, qa1, qa2, qm)
+                else:
+                    for i in range(np.uint64(n_px)):
+                        dc, dr = buf_dc[i], buf_dr[i]
+                        qx, qy, qz, qa0, qa1, qa2, qm, _, _, _ = _lane_grad(
+                            2, dc, dr, sp, pn, pp, pa, has_colors, gray, ambient, light_v, eye_v,
+                            buf_g0[i], buf_g1[i], buf_g2[i],
+                        )  # fmt: skip
+                        acc = _face_sums(acc, dc, dr, one, qx, qy, qz, qa0, qa1, qa2, qm)
             # e_i = (∂L/∂b_i − m)/s per pixel, summed plain, Δc- and Δr-weighted (slot 6: m)
             ms = (acc[18], acc[19], acc[20])
             ea = _corner_sums(normals, tn, a, acc, 0)
