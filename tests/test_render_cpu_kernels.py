@@ -31,12 +31,23 @@ def _scenes():
     aligned = Cameras.look_at(
         torch.tensor([[0.0, 0.0, 2.0]]), (0.0, 0.0, 0.0), fov_deg=50.0, resolution=(24, 32)
     )
+    # each face twice, wound both ways: every covered pixel is a tie between a face seen from
+    # the front and one seen from behind, the lower index first or second
+    twins = grid_f[:, [0, 2, 1]]
+    # a smaller grid seen from behind in front of one seen from the front: drawn after it,
+    # it must still win where it is nearer (and nowhere else)
+    near_v = grid_v * torch.tensor([0.6, 0.6, 1.0]) + torch.tensor([0.1, 0.0, 0.4])
+    layered_v = torch.cat([grid_v, near_v])
+    layered_f = torch.cat([grid_f, twins + grid_v.shape[0]])
     for name, v, f, cams in (
         ("sphere", sphere_v, sphere_f, orbit),
         ("icosphere", ico_v, ico_f, orbit),
         ("torus", torus_v, torus_f, orbit),
         ("torus-close", torus_v, torus_f, close),
         ("grid", grid_v, grid_f, aligned),
+        ("grid-twins-back-first", grid_v, torch.cat([twins, grid_f]), aligned),
+        ("grid-twins-front-first", grid_v, torch.cat([grid_f, twins]), orbit),
+        ("grid-layered", layered_v, layered_f, aligned),
     ):
         for dtype in (torch.float32, torch.float64):
             c = cams.to(dtype=dtype)

@@ -119,6 +119,13 @@ def _prefetch(typingctx, arr, row):
     return types.void(arr, row), codegen
 
 
+FRONT, BACK = 1, 2
+"""States of a set-up face besides 0 (draws nothing): seen from the front (or across the eye
+plane), or from behind in front of the eye."""
+
+TILE = 16
+"""Columns per tile of the z-buffer's occlusion bound for faces seen from behind."""
+
 PREFETCH_AHEAD = 4
 """Entries (runs, silhouette pairs) ahead whose image gradient the render's backward
 prefetches."""
@@ -126,14 +133,17 @@ prefetches."""
 
 @njit(cache=True)
 def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
-    """Set up every face f of view v as row f of coef (F,12), span (F,12) float64, boxes (F,4)
+    """Set up every face f of view v as row f of coef (F,13), span (F,12) float64, boxes (F,4)
     and valid (F,), and bin the valid faces into bands: the CSR (offsets, members) of
     :func:`_bin_bands`. A face is not valid when it draws nothing: outside [near, far],
     degenerate, non-finite, culled or no pixel center in its box.
 
     coef: the oriented edge coefficients ``E_i = h_j × h_k`` (coefficient of x, of y,
-    constant; edge i opposite corner i; image-centered pixel coordinates) and the
-    inverse-depth plane ``ΣE_i/|det|``. span, set only for boxes at least 2·LANES columns
+    constant; edge i opposite corner i; image-centered pixel coordinates), the
+    inverse-depth plane ``ΣE_i/|det|`` and, for a face seen from behind, a bound above the
+    inverse depth of every pixel it covers (its nearest corner's, with a margin for
+    rounding). valid: 0, :data:`FRONT` or :data:`BACK` (seen from behind, in front of the
+    eye: drawn after the others, see :func:`_raster_band`). span, set only for boxes at least 2·LANES columns
     wide: per edge, a lower and an upper bound line (slope, intercept) of the covered columns
     of a row in pixel units, widened by a margin that covers the rounding of the edge test
     (the test itself still decides). boxes: the inclusive pixel box c0, r0, c1, r1.
@@ -152,7 +162,7 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
     x_max, y_max = w / 2.0 + 1.0, h / 2.0 + 1.0
     n_faces = faces.shape[0]
     for f in range(n_faces):
-        valid[f] = False
+        valid[f] = 0
         k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
         x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
         y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
@@ -202,7 +212,17 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
         coef[f, 9], coef[f, 10] = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet
         coef[f, 11] = (e2 + e5 + e8) / adet
         boxes[f, 0], boxes[f, 1], boxes[f, 2], boxes[f, 3] = c0, r0, c1, r1
-        valid[f] = True
+        valid[f] = FRONT
+        if w_min > 0 and det > 0:
+            valid[f] = BACK
+            # 1/w is affine over the face: at most its nearest corner's; the margin covers
+            # the plane's rounding at any pixel of the image, centers just off an edge and
+            # the float32 rounding of the z-buffer's keys (2^-23 relative)
+            px, py, pz = abs(coef[f, 9]), abs(coef[f, 10]), abs(coef[f, 11])
+            spread = px * dt(x_max) + py * dt(y_max) + pz
+            nearest = dt(1.0) / w_min
+            margin = dt(64.0 * eps) * spread + dt(1e-3) * (px + py) + dt(1e-6) * nearest
+            coef[f, 12] = nearest + margin
         if c1 - c0 < 2 * LANES:
             continue  # narrow: _raster_band tests its whole box rows
         # D_i(x) = (E_i1·y + E_i2) + E_i0·x ≥ 0 bounds x on one side: x ≥ or ≤
@@ -223,21 +243,25 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
 
 @njit(cache=True)
 def _bin_bands(boxes, valid, n_faces, n_bands):
-    """(offsets (n_bands+1,), members) CSR lists of the valid faces (valid (F,), boxes (F,4))
-    per band of :data:`ROWS_PER_BAND` rows, faces in index order."""
-    counts = np.zeros(n_bands + 1, np.int64)
+    """(offsets (2·n_bands+1,), members) CSR lists of the valid faces (valid (F,), boxes
+    (F,4)) per band of :data:`ROWS_PER_BAND` rows: band b's :data:`FRONT` faces are members
+    offsets[2b] to offsets[2b+1], its :data:`BACK` faces from there to offsets[2b+2], each
+    in index order."""
+    counts = np.zeros(2 * n_bands + 1, np.int64)
     for f in range(n_faces):
         if valid[f]:
+            slot = 2 if valid[f] == BACK else 1
             for band in range(boxes[f, 1] // ROWS_PER_BAND, boxes[f, 3] // ROWS_PER_BAND + 1):
-                counts[band + 1] += 1
+                counts[2 * band + slot] += 1
     offsets = np.cumsum(counts)
     members = np.empty(offsets[-1], np.int64)
     fill = offsets[:-1].copy()
     for f in range(n_faces):
         if valid[f]:
+            slot = 1 if valid[f] == BACK else 0
             for band in range(boxes[f, 1] // ROWS_PER_BAND, boxes[f, 3] // ROWS_PER_BAND + 1):
-                members[fill[band]] = f
-                fill[band] += 1
+                members[fill[2 * band + slot]] = f
+                fill[2 * band + slot] += 1
     return offsets, members
 
 
@@ -248,80 +272,128 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
 
     Every pixel of a face's box row is tested exactly: all three ``D_i = (E_i1·y + E_i2) +
     E_i0·x ≥ 0``, the inverse depth ``(P_0·x + P_1·y) + P_2`` within [1/far, 1/near], nearest
-    wins (ties: the lower face, which comes first). The columns are tested :data:`LANES` at a
-    time without branches, which the compiler turns into vector instructions; rows of boxes
-    wider than two chunks are first narrowed to the face's span lines. xcol (W + LANES,): the
-    image-centered x of each column's center.
+    wins (ties: the lower face). The columns are tested :data:`LANES` at a time without
+    branches, which the compiler turns into vector instructions; rows of boxes wider than two
+    chunks are first narrowed to the face's span lines. xcol (W + LANES,): the image-centered
+    x of each column's center.
+
+    The faces seen from behind (:data:`BACK`) come after the others (:func:`_bin_bands`):
+    a tie then goes to the lower face explicitly, so the ids are those of index order. By
+    then the nearer surface is mostly drawn: a back face is skipped in the band where every
+    pixel of the band's :data:`TILE`-column tiles that its box spans already holds a nearer
+    inverse depth than any of its own pixels can have (coef[f, 12]). On a closed mesh seen
+    from outside no face seen from behind is visible, and most are skipped so.
     """
     dt = coef.dtype.type
     inv_lo, inv_hi = consts[2], consts[3]
     row_lo = band * ROWS_PER_BAND
     row_hi = min(row_lo + ROWS_PER_BAND, h) - 1
+    w = best.shape[1] - LANES
     best[:, :] = -np.inf
     fid[:, :] = -1
-    for m in range(offsets[band], offsets[band + 1]):
-        f = members[m]
-        c0, c1 = boxes[f, 0], boxes[f, 2]
-        ex0, ey0, ez0, ex1, ey1, ez1 = (
-            coef[f, 0],
-            coef[f, 1],
-            coef[f, 2],
-            coef[f, 3],
-            coef[f, 4],
-            coef[f, 5],
-        )
-        ex2, ey2, ez2 = coef[f, 6], coef[f, 7], coef[f, 8]
-        px, py, pz = coef[f, 9], coef[f, 10], coef[f, 11]
-        face = np.int32(f)
-        for r in range(max(boxes[f, 1], row_lo), min(boxes[f, 3], row_hi) + 1):
-            y = dt(r + 0.5 - h / 2.0)
-            row0 = ey0 * y + ez0
-            row1 = ey1 * y + ez1
-            row2 = ey2 * y + ez2
-            py_y = py * y
-            cs, ce = c0, c1
-            if c1 - c0 >= 2 * LANES:
-                yd = float(y)
-                lo = max(
-                    max(span[f, 0] * yd + span[f, 3], span[f, 1] * yd + span[f, 4]),
-                    span[f, 2] * yd + span[f, 5],
-                )
-                hi = min(
-                    min(span[f, 6] * yd + span[f, 9], span[f, 7] * yd + span[f, 10]),
-                    span[f, 8] * yd + span[f, 11],
-                )
-                if lo > cs:  # also false for NaN: the box stays
-                    cs = _ceil(lo) if lo < c1 + 1 else c1 + 1
-                if hi < ce:
-                    ce = _floor(hi) if hi > c0 - 1 else c0 - 1
-            # unsigned indices: numba's negative-index wraparound would keep the chunk scalar
-            i = np.uint64(r - row_lo)
-            for start in range(cs, ce + 1, LANES):
-                first = np.uint64(start)
-                n_in = np.int32(ce + 1 - start)  # the chunk's columns in the box, against the lane
-                for j in range(np.uint64(LANES)):
-                    c = first + j
-                    x = xcol[c]
-                    inv = (px * x + py_y) + pz
-                    key = np.float32(inv)
-                    old = best[i, c]
-                    hit = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
-                    hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (key > old)
-                    hit = hit & (np.int32(j) < n_in)
-                    best[i, c] = key if hit else old
-                    fid[i, c] = face if hit else fid[i, c]
+    n_tiles = (w + TILE - 1) // TILE
+    far_band = np.empty(n_tiles, np.float32)  # each tile's farthest pixel in the band
+    for group in range(2):
+        back = group == 1
+        lo_m, hi_m = offsets[2 * band + group], offsets[2 * band + group + 1]
+        if back and hi_m > lo_m:
+            # each tile's least inverse depth over the band: a tree of minima per row, not a
+            # chain of dependent ones (written out here: arrays passed into an inlined helper
+            # with branches cost reference counting)
+            for t in range(n_tiles):
+                far = np.float32(np.inf)
+                q = np.uint64(t * TILE)
+                for i in range(ROWS_PER_BAND):
+                    if t * TILE + TILE <= w:
+                        m0 = min(best[i, q], best[i, q + 1])
+                        m1 = min(best[i, q + 2], best[i, q + 3])
+                        m2 = min(best[i, q + 4], best[i, q + 5])
+                        m3 = min(best[i, q + 6], best[i, q + 7])
+                        m4 = min(best[i, q + 8], best[i, q + 9])
+                        m5 = min(best[i, q + 10], best[i, q + 11])
+                        m6 = min(best[i, q + 12], best[i, q + 13])
+                        m7 = min(best[i, q + 14], best[i, q + 15])
+                        m0, m2, m4, m6 = min(m0, m1), min(m2, m3), min(m4, m5), min(m6, m7)
+                        far = min(far, min(min(m0, m2), min(m4, m6)))
+                    else:  # the last, partial tile
+                        for c in range(t * TILE, w):
+                            far = min(far, best[i, c])
+                far_band[t] = far
+        for m in range(lo_m, hi_m):
+            f = members[m]
+            c0, c1 = boxes[f, 0], boxes[f, 2]
+            r_first, r_last = max(boxes[f, 1], row_lo), min(boxes[f, 3], row_hi)
+            reach = coef[f, 12] if back else dt(np.inf)
+            if back:  # hidden where all its tiles are nearer than the face reaches
+                nearest_far = np.float32(np.inf)
+                for t in range(c0 // TILE, c1 // TILE + 1):
+                    nearest_far = min(nearest_far, far_band[t])
+                if nearest_far > reach:
+                    continue
+            ex0, ey0, ez0, ex1, ey1, ez1 = (
+                coef[f, 0],
+                coef[f, 1],
+                coef[f, 2],
+                coef[f, 3],
+                coef[f, 4],
+                coef[f, 5],
+            )
+            ex2, ey2, ez2 = coef[f, 6], coef[f, 7], coef[f, 8]
+            px, py, pz = coef[f, 9], coef[f, 10], coef[f, 11]
+            face = np.int32(f)
+            for r in range(r_first, r_last + 1):
+                y = dt(r + 0.5 - h / 2.0)
+                row0 = ey0 * y + ez0
+                row1 = ey1 * y + ez1
+                row2 = ey2 * y + ez2
+                py_y = py * y
+                cs, ce = c0, c1
+                if c1 - c0 >= 2 * LANES:
+                    yd = float(y)
+                    lo = max(
+                        max(span[f, 0] * yd + span[f, 3], span[f, 1] * yd + span[f, 4]),
+                        span[f, 2] * yd + span[f, 5],
+                    )
+                    hi = min(
+                        min(span[f, 6] * yd + span[f, 9], span[f, 7] * yd + span[f, 10]),
+                        span[f, 8] * yd + span[f, 11],
+                    )
+                    if lo > cs:  # also false for NaN: the box stays
+                        cs = _ceil(lo) if lo < c1 + 1 else c1 + 1
+                    if hi < ce:
+                        ce = _floor(hi) if hi > c0 - 1 else c0 - 1
+                # unsigned indices: numba's negative-index wraparound would keep the chunk
+                # scalar
+                i = np.uint64(r - row_lo)
+                for start in range(cs, ce + 1, LANES):
+                    first = np.uint64(start)
+                    n_in = np.int32(ce + 1 - start)  # the chunk's columns in the box, by lane
+                    for j in range(np.uint64(LANES)):
+                        c = first + j
+                        x = xcol[c]
+                        inv = (px * x + py_y) + pz
+                        key = np.float32(inv)
+                        old = best[i, c]
+                        held = fid[i, c]
+                        hit = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
+                        hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (np.int32(j) < n_in)
+                        # index order: a later face wins only nearer; a back face also ties
+                        # with a higher one
+                        hit = hit & ((key > old) | (back & (key == old) & (face < held)))
+                        best[i, c] = key if hit else old
+                        fid[i, c] = face if hit else held
 
 
 @njit(cache=True)
 def _zbuffer_workspace(hv, n_faces, w):
-    """Work arrays of the z-buffer for F faces and W columns: coef (F,12), span (F,12), boxes
+    """Work arrays of the z-buffer for F faces and W columns: coef (F,13), span (F,12), boxes
     (F,4), valid (F,) (see :func:`_setup_view`), the column centers (W + LANES,) and the band's
     inverse depths and face ids (ROWS_PER_BAND, W + LANES)."""
     return (
-        np.empty((n_faces, 12), hv.dtype),
+        np.empty((n_faces, 13), hv.dtype),
         np.empty((n_faces, 12), np.float64),
         np.empty((n_faces, 4), np.int64),
-        np.zeros(n_faces, np.bool_),
+        np.zeros(n_faces, np.int8),
         column_centers(w, hv),
         np.empty((ROWS_PER_BAND, w + LANES), np.float32),
         np.empty((ROWS_PER_BAND, w + LANES), np.int32),
