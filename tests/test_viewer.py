@@ -144,6 +144,7 @@ def test_view_command_serves_until_stopped(tmp_path):
 
     write_glb(waving_flag(2), tmp_path / "flag.glb")
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    env["PYTHONFAULTHANDLER"] = "1"  # SIGABRT dumps every thread's stack (see below)
     cmd = [sys.executable, "-m", "textmesh4d", "view", str(tmp_path)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -156,10 +157,16 @@ def test_view_command_serves_until_stopped(tmp_path):
         assert status == 200 and json.loads(body)["default"] == "flag.glb"
     finally:
         proc.send_signal(signal.SIGINT)
-        # generous: once, with the other test worker compiling kernels on both cores, the
-        # exit took longer than 10 s
-        proc.wait(timeout=60)
-    assert proc.returncode == 0
+        try:
+            # generous: twice in fresh-clone CI runs (of many) the exit took longer than 10
+            # s, once longer than 60, with the other test worker compiling kernels
+            out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            out, err = proc.communicate(timeout=30)
+            pytest.fail(f"the viewer did not stop on SIGINT; its threads:\n{err[-4000:]}")
+    assert proc.returncode == 0, err[-2000:]
+    assert "stopped" in out
 
 
 @pytest.mark.browser
