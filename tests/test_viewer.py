@@ -145,7 +145,13 @@ def test_view_command_serves_until_stopped(tmp_path):
     write_glb(waving_flag(2), tmp_path / "flag.glb")
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
     env["PYTHONFAULTHANDLER"] = "1"  # SIGABRT dumps every thread's stack (see below)
-    cmd = [sys.executable, "-m", "textmesh4d", "view", str(tmp_path)]
+    # the child inherits its parent's SIGINT disposition, and a test worker may ignore SIGINT
+    # (Python then installs no KeyboardInterrupt handler): restore it as a terminal has it
+    boot = (
+        "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "runpy.run_module('textmesh4d', run_name='__main__', alter_sys=True)"
+    )
+    cmd = [sys.executable, "-c", boot, "view", str(tmp_path)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         line = proc.stdout.readline()
@@ -158,8 +164,6 @@ def test_view_command_serves_until_stopped(tmp_path):
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            # generous: twice in fresh-clone CI runs (of many) the exit took longer than 10
-            # s, once longer than 60, with the other test worker compiling kernels
             out, err = proc.communicate(timeout=60)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGABRT)
