@@ -1801,15 +1801,6 @@ def _run_pixel(t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez):
 
 
 @njit(cache=True, inline="always")
-def _run_albedo(has_colors, gray, pa, t, inv):
-    """The albedo at step t of a run: the vertex colors' planes pa (:func:`_plane3`) over
-    1/Σd = inv, or the constant gray. Scalars and tuples only."""
-    if has_colors:
-        return (pa[0] + t * pa[1]) * inv, (pa[2] + t * pa[3]) * inv, (pa[4] + t * pa[5]) * inv
-    return gray, gray, gray
-
-
-@njit(cache=True, inline="always")
 def _row_stretches(ids, v, r, w, starts):
     """Split row r of view v of ids (B,H,W) into stretches of equal ids (runs of one face, or
     empty pixels): their first columns into starts (≥ W + 1,) int64, in order, then W after
@@ -1833,8 +1824,8 @@ def _row_stretches(ids, v, r, w, starts):
 
 @njit(cache=True, inline="always")
 def _lane_color(mode, t, s0, s1, z0, z1, pn, pp, pa, has_colors, gray, ambient, light, eye):
-    """(depth, r, g, b) at step t of a run, as :func:`_run_pixel`, :func:`_run_albedo` and
-    :func:`_shade_color` give them, with fewer operations: the run's planes pn, pp, pa
+    """(depth, r, g, b) at step t of a run, as :func:`_run_pixel` and :func:`_shade_color` give
+    them (the albedo: the vertex colors' plane pa over Σd, or gray), with fewer operations: the run's planes pn, pp, pa
     (:func:`_plane3`), the sums' planes ``Σd_i + t·Σq_i = s0 + t·s1`` and
     ``Σ(d_i + t·q_i)·w_i = z0 + t·z1`` (depth = that over the first), light (lx, ly, lz),
     eye (ex, ey, ez). Called with a literal mode, so each caller's loop keeps only its mode.
@@ -2128,48 +2119,13 @@ def _shift_planes(pl, col, row):
 
 
 @njit(cache=True, inline="always")
-def _face_pixel(dc, dr, d, q, s, pn, pp, ex, ey, ez):
-    """The pixel dc columns and dr rows from a face's reference pixel, with the edge functions
-    d (3) there, their steps q (3) per column and s (3) per row, the normal and point planes
-    pn, pp (:func:`_face_plane3`) and the eye (ex, ey, ez): (1/Σd, the interpolated normal x
-    (3), its unit n (3), max(|x|, eps), |x| (as :func:`_unit`), and −1 where n points away
-    from the eye, else +1). Scalars and tuples only."""
-    e0 = d[0] + dc * q[0] + dr * s[0]
-    e1 = d[1] + dc * q[1] + dr * s[1]
-    e2 = d[2] + dc * q[2] + dr * s[2]
-    inv = type(dc)(1.0) / (e0 + e1 + e2)
-    x = (pn[0] + dc * pn[1] + dr * pn[2]) * inv
-    y = (pn[3] + dc * pn[4] + dr * pn[5]) * inv
-    z = (pn[6] + dc * pn[7] + dr * pn[8]) * inv
-    nx, ny, nz, m, length = _unit(x, y, z)
-    px = (pp[0] + dc * pp[1] + dr * pp[2]) * inv
-    py = (pp[3] + dc * pp[4] + dr * pp[5]) * inv
-    pz = (pp[6] + dc * pp[7] + dr * pp[8]) * inv
-    dot = nx * (ex - px) + ny * (ey - py) + nz * (ez - pz)
-    sgn = type(dc)(-1.0 if dot < 0 else 1.0)
-    return inv, x, y, z, nx, ny, nz, m, length, sgn
-
-
-@njit(cache=True, inline="always")
-def _face_albedo(has_colors, gray, pa, dc, dr, inv):
-    """The albedo at a face's pixel (:func:`_face_pixel`): the vertex colors' planes pa
-    (:func:`_face_plane3`) over 1/Σd = inv, or the constant gray. Scalars and tuples only."""
-    if has_colors:
-        return (
-            (pa[0] + dc * pa[1] + dr * pa[2]) * inv,
-            (pa[3] + dc * pa[4] + dr * pa[5]) * inv,
-            (pa[6] + dc * pa[7] + dr * pa[8]) * inv,
-        )
-    return gray, gray, gray
-
-
-@njit(cache=True, inline="always")
 def _lane_grad(mode, dc, dr, sp, pn, pp, pa, has_colors, gray, ambient, light, eye, g0, g1, g2):
-    """The backward of a face's pixel Δc = dc, Δr = dr from it reference pixel, as
-    :func:`_face_pixel`, :func:`_face_albedo` and :func:`_shade_grad` give it, with fewer
-    operations (the forward's :func:`_lane_color`): its shares of the face sums, already over
-    s (:func:`_face_sums` with 1/s = 1): the normal's (3), the albedo's (3), the mean's (1),
-    and the light's gradient (3), for the image gradient (g0, g1, g2). sp: the plane (value,
+    """The backward of a face's pixel Δc = dc, Δr = dr from its reference pixel, for the image
+    gradient (g0, g1, g2): the forward's values again in :func:`_lane_color`'s form (with the
+    face's planes, per column and per row), pushed back as :func:`_unit` and
+    :func:`_shade_grad` would. Returns its shares of the face sums, already over s
+    (:func:`_face_sums` with 1/s = 1) — the normal's (3), the albedo's (3), the mean's (1) —
+    and its share of the light's gradient (3). sp: the plane (value,
     per column, per row) of s = Σ(d_i + Δc·q_i + Δr·s_i); pn, pp, pa: :func:`_face_plane3`.
     Called with a literal mode, so each caller's loop keeps only its mode.
 
@@ -2616,7 +2572,9 @@ def _render_backward(
                 while n_px % LANES > 1:
                     buf_dc[n_px] = buf_dr[n_px] = buf_g0[n_px] = buf_g1[n_px] = buf_g2[n_px] = zero
                     n_px += 1
-                # one loop per shading mode (a literal mode in :func:`_lane_grad`)
+                # one loop per shading mode (a literal mode in :func:`_lane_grad`), written
+                # out three times: a helper taking the face's buffers would count their
+                # references once per face
                 sp = (d0 + d1 + d2, q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2])
                 one = dt(1.0)
                 if mode == 1:
