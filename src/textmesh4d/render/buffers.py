@@ -69,29 +69,35 @@ def _huge_page_array(nbytes: int) -> np.ndarray | None:
     return whole[offset : offset + nbytes]
 
 
-def empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialised contiguous CPU tensor of shape and dtype, on transparent huge pages
-    when it is large and the system allows it (see the module docstring)."""
+def _byte_size(shape: tuple[int, ...], dtype: torch.dtype) -> tuple[type | None, int]:
+    """(NumPy dtype or None, bytes) of a tensor of shape and dtype; 0 bytes for a dtype
+    without a NumPy twin (such tensors come from ``torch.empty``)."""
     n = 1
     for s in shape:
         n *= int(s)
     np_dtype = _TORCH_TO_NUMPY.get(dtype)
-    nbytes = 0 if np_dtype is None else n * np.dtype(np_dtype).itemsize
+    return np_dtype, 0 if np_dtype is None else n * np.dtype(np_dtype).itemsize
+
+
+def _huge_page_block(nbytes: int) -> np.ndarray | None:
+    """:func:`_huge_page_array` of nbytes where it applies: at least
+    :data:`HUGE_PAGE_MIN_BYTES` on Linux with ``MADV_HUGEPAGE``; else None."""
     use_huge = (
         nbytes >= HUGE_PAGE_MIN_BYTES
         and sys.platform.startswith("linux")
         and hasattr(mmap, "MADV_HUGEPAGE")
     )
-    raw = _huge_page_array(nbytes) if use_huge else None
+    return _huge_page_array(nbytes) if use_huge else None
+
+
+def empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised contiguous CPU tensor of shape and dtype, on transparent huge pages
+    when it is large and the system allows it (see the module docstring)."""
+    np_dtype, nbytes = _byte_size(shape, dtype)
+    raw = _huge_page_block(nbytes)
     if raw is None:
         return torch.empty(shape, dtype=dtype)
     return torch.from_numpy(raw.view(np_dtype).reshape(shape))
-
-
-def _block(nbytes: int) -> np.ndarray:
-    """A uint8 array of nbytes: on huge pages where the system allows it, else ordinary."""
-    raw = _huge_page_array(nbytes) if sys.platform.startswith("linux") else None
-    return np.empty(nbytes, np.uint8) if raw is None else raw
 
 
 class RenderBuffers:
@@ -138,11 +144,7 @@ class RenderBuffers:
     def empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         """An uninitialised contiguous CPU tensor of shape and dtype, from returned memory of
         its byte size when there is some (see the class docstring), else as :func:`empty`."""
-        n = 1
-        for s in shape:
-            n *= int(s)
-        np_dtype = _TORCH_TO_NUMPY.get(dtype)
-        nbytes = 0 if np_dtype is None else n * np.dtype(np_dtype).itemsize
+        np_dtype, nbytes = _byte_size(shape, dtype)
         if nbytes < HUGE_PAGE_MIN_BYTES:
             return empty(shape, dtype)
         with self._lock:
@@ -152,7 +154,10 @@ class RenderBuffers:
                 self._free_bytes -= nbytes
                 self.reused += 1
         if raw is None:
-            raw = _block(nbytes)
+            # on huge pages where the system allows it (as :func:`empty`), else ordinary
+            raw = _huge_page_block(nbytes)
+            if raw is None:
+                raw = np.empty(nbytes, np.uint8)
             with self._lock:
                 self.allocated += 1
         array = raw.view(np_dtype).reshape(shape)
