@@ -139,7 +139,9 @@ def test_silhouette_mask_keeps_every_pair_of_the_full_scan():
             cpu_kernels._face_orientation(proj, cw.numpy(), view, faces_n, orient, front)
             found = []
             every = cpu_kernels._pair_mask(h, w)
-            every[:, :w] = 1
+            for r in range(h):
+                cpu_kernels._mark_row_span(every, r, -1.0, w + 1.0, w)
+            assert every[:, :w].all()
             for mask in (cpu_kernels._pair_mask(h, w), every):
                 pairs, n = cpu_kernels._view_pairs(
                     view, face_id[view], depth[view], proj, faces_n, topology, orient, front,

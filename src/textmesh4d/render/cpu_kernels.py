@@ -60,6 +60,7 @@ import torch
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
+from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
 from torch import Tensor
 
@@ -754,10 +755,14 @@ FAR_EDGE = 1e5
 
 @njit(cache=True, inline="always")
 def _mark_row_span(mask, r, x_lo, x_hi, w):
-    """Set mask[r, c] for the columns whose centers lie in [x_lo, x_hi] (clamped to the row)."""
+    """Mark in mask (:func:`_pair_mask`) row r the columns whose centers lie in [x_lo, x_hi]
+    (clamped to the row), and their words of 8 columns in the row's index."""
     lo, hi = max(_ceil(x_lo - 0.5), 0), min(_floor(x_hi - 0.5), w - 1)
     for c in range(lo, hi + 1):
         mask[r, c] = 1
+    index = (w + 7) // 8 * 8  # the row's index: bit k of its bytes for word k
+    for word in range(lo // 8, hi // 8 + 1):
+        mask[r, index + word // 8] |= np.uint8(1 << (word % 8))
 
 
 @njit(cache=True)
@@ -809,8 +814,110 @@ def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
 
 @njit(cache=True)
 def _pair_mask(h, w):
-    """The zero mask of :func:`_view_pairs` for (H, W) images: (H, W rounded up to 8) uint8."""
-    return np.zeros((h, (w + 7) // 8 * 8), np.uint8)
+    """The zero mask of :func:`_view_pairs` for (H, W) images, (H, W8 + 8·S) uint8 with W8 the
+    width rounded up to 8: per row a byte per column (1: marked), then an index of S uint64
+    with a bit per word of 8 columns (1: the word may hold marks), so that a scan of the
+    marks skips the unmarked words without reading them."""
+    n_words = (w + 7) // 8
+    return np.zeros((h, 8 * n_words + 8 * ((n_words + 63) // 64)), np.uint8)
+
+
+@njit(cache=True)
+def _pair_rows(
+    v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n, mask, r_lo, r_hi
+):
+    """The pairs of :func:`_view_pairs` whose first pixel is in rows r_lo to r_hi − 1 (the
+    rows' horizontal pairs, then their vertical ones, whose second pixel is in the row below),
+    appended to pairs from row n, growing it when full; returns (pairs, new n). Their marks in
+    mask (:func:`_mark_silhouettes`) are cleared."""
+    h, w = face_id.shape
+    n_verts = proj.shape[1]
+    dt = proj.dtype.type
+    half = dt(0.5)
+    words = mask.reshape(-1).view(np.uint64)
+    row_words = mask.shape[1] // 8
+    n_words = (w + 7) // 8  # a row's words of marks, then its index (:func:`_pair_mask`)
+    for axis in range(2):
+        for r in range(r_lo, r_hi):
+            for k in range(row_words - n_words):
+                index = r * row_words + n_words + k
+                bits = words[index]
+                if axis == 1:
+                    words[index] = 0
+                while bits != 0:
+                    word = 64 * k + trailing_zeros(bits)
+                    bits &= bits - np.uint64(1)
+                    for c in range(8 * word, min(8 * word + 8, w)):
+                        if mask[r, c] == 0:
+                            continue
+                        if axis == 1:
+                            mask[r, c] = 0  # both scans done: leave the mask clear
+                        r2, c2 = r + axis, c + 1 - axis
+                        if r2 == h or c2 == w:
+                            continue
+                        fa, fb = face_id[r, c], face_id[r2, c2]
+                        if fa == fb or (
+                            fa >= 0 and fb >= 0 and _adjacent_alike(fa, fb, topology, orient)
+                        ):
+                            continue
+                        p_a, p_b = r * w + c, r2 * w + c2
+                        if depth[r, c] <= depth[r2, c2]:
+                            p_in, p_out = p_a, p_b
+                        else:
+                            p_in, p_out = p_b, p_a
+                        # the walk: from p_in's face across shared edges along the segment between
+                        # the two centers; (face, edge) where it leaves the surface, or none when it
+                        # ends on the surface or reaches p_out's face first (in this body, not a
+                        # helper: a call costs reference counting of its array arguments)
+                        r_in, c_in = p_in // w, p_in % w
+                        r_out, c_out = p_out // w, p_out % w
+                        f_out = face_id[r_out, c_out]
+                        cur = face_id[r_in, c_in]
+                        face = edge = -1
+                        if cur < 0 or not front[cur]:
+                            continue
+                        ax, ay = dt(c_in) + half, dt(r_in) + half
+                        bx, by = dt(c_out) + half, dt(r_out) + half
+                        for _ in range(max_walk):
+                            s = orient[cur]
+                            t_exit = np.inf
+                            leave = 0
+                            for i in range(3):
+                                ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
+                                vax, vay = proj[v, ka, 0], proj[v, ka, 1]
+                                dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
+                                e0 = s * (dx * (ay - vay) - dy * (ax - vax))
+                                e1 = s * (dx * (by - vay) - dy * (bx - vax))
+                                t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
+                                if math.isnan(t_x):
+                                    t_exit = np.nan
+                                    break
+                                if t_x < t_exit:
+                                    t_exit, leave = t_x, i
+                            if not t_exit <= 1.0:
+                                break  # the segment ends on this face (or NaN)
+                            nb = topology[cur, leave]
+                            if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
+                                face, edge = cur, leave
+                                break
+                            if nb == f_out:
+                                break
+                            cur = nb
+                        if face < 0:
+                            continue
+                        ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
+                        dx = proj[v, kb, 0] - proj[v, ka, 0]
+                        dy = proj[v, kb, 1] - proj[v, ka, 1]
+                        if (abs(dy) >= abs(dx)) != (axis == 0):
+                            continue
+                        if n == pairs.shape[0]:
+                            grown = np.empty((2 * n + 256, 4), np.int64)
+                            grown[:n] = pairs[:n]
+                            pairs = grown
+                        pairs[n, 0], pairs[n, 1] = v * h * w + p_in, v * h * w + p_out
+                        pairs[n, 2], pairs[n, 3] = v * n_verts + ka, v * n_verts + kb
+                        n += 1
+    return pairs, n
 
 
 @njit(cache=True)
@@ -828,91 +935,13 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     steep edges, vertical pairs flat ones. orient, front (F,): of view v
     (:func:`_face_orientation`). Only pairs whose first pixel is near a silhouette edge are
     tested (:func:`_mark_silhouettes`); mask (H, W rounded up to 8) uint8 comes and is left
-    all zero.
+    all zero. The pairs come in :func:`_pair_rows`' order for all rows at once.
     """
-    h, w = face_id.shape
-    n_verts = proj.shape[1]
-    dt = proj.dtype.type
-    half = dt(0.5)
-    _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w)
-    words = mask.reshape(-1).view(np.uint64)  # 8 pixels at a time: most are unmarked
-    n_words = mask.shape[1] // 8
-    for axis in range(2):
-        for r in range(h):
-            for word in range(n_words):
-                if words[r * n_words + word] == 0:
-                    continue
-                for c in range(8 * word, min(8 * word + 8, w)):
-                    if mask[r, c] == 0:
-                        continue
-                    if axis == 1:
-                        mask[r, c] = 0  # both scans done: leave the mask clear
-                    r2, c2 = r + axis, c + 1 - axis
-                    if r2 == h or c2 == w:
-                        continue
-                    fa, fb = face_id[r, c], face_id[r2, c2]
-                    if fa == fb or (
-                        fa >= 0 and fb >= 0 and _adjacent_alike(fa, fb, topology, orient)
-                    ):
-                        continue
-                    p_a, p_b = r * w + c, r2 * w + c2
-                    if depth[r, c] <= depth[r2, c2]:
-                        p_in, p_out = p_a, p_b
-                    else:
-                        p_in, p_out = p_b, p_a
-                    # the walk: from p_in's face across shared edges along the segment between
-                    # the two centers; (face, edge) where it leaves the surface, or none when it
-                    # ends on the surface or reaches p_out's face first (in this body, not a
-                    # helper: a call costs reference counting of its array arguments)
-                    r_in, c_in = p_in // w, p_in % w
-                    r_out, c_out = p_out // w, p_out % w
-                    f_out = face_id[r_out, c_out]
-                    cur = face_id[r_in, c_in]
-                    face = edge = -1
-                    if cur < 0 or not front[cur]:
-                        continue
-                    ax, ay = dt(c_in) + half, dt(r_in) + half
-                    bx, by = dt(c_out) + half, dt(r_out) + half
-                    for _ in range(max_walk):
-                        s = orient[cur]
-                        t_exit = np.inf
-                        leave = 0
-                        for i in range(3):
-                            ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
-                            vax, vay = proj[v, ka, 0], proj[v, ka, 1]
-                            dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
-                            e0 = s * (dx * (ay - vay) - dy * (ax - vax))
-                            e1 = s * (dx * (by - vay) - dy * (bx - vax))
-                            t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
-                            if math.isnan(t_x):
-                                t_exit = np.nan
-                                break
-                            if t_x < t_exit:
-                                t_exit, leave = t_x, i
-                        if not t_exit <= 1.0:
-                            break  # the segment ends on this face (or NaN)
-                        nb = topology[cur, leave]
-                        if not (nb >= 0 and orient[nb] == orient[cur] and front[nb]):
-                            face, edge = cur, leave
-                            break
-                        if nb == f_out:
-                            break
-                        cur = nb
-                    if face < 0:
-                        continue
-                    ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
-                    dx = proj[v, kb, 0] - proj[v, ka, 0]
-                    dy = proj[v, kb, 1] - proj[v, ka, 1]
-                    if (abs(dy) >= abs(dx)) != (axis == 0):
-                        continue
-                    if n == pairs.shape[0]:
-                        grown = np.empty((2 * n + 256, 4), np.int64)
-                        grown[:n] = pairs[:n]
-                        pairs = grown
-                    pairs[n, 0], pairs[n, 1] = v * h * w + p_in, v * h * w + p_out
-                    pairs[n, 2], pairs[n, 3] = v * n_verts + ka, v * n_verts + kb
-                    n += 1
-    return pairs, n
+    _mark_silhouettes(v, proj, faces, topology, orient, front, mask, face_id.shape[1])
+    return _pair_rows(
+        v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n, mask, 0,
+        face_id.shape[0],
+    )  # fmt: skip
 
 
 @njit(cache=True)
@@ -1987,6 +2016,23 @@ def _shade_band(
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = buf[1, j], buf[2, j], buf[3, j], 1.0
 
 
+@njit(cache=True, inline="always")
+def _blend_pairs(flat_proj, pairs, pair_colors, lo, hi, w, h, rgb, alpha):
+    """Blend the silhouette pairs lo to hi − 1 into rgb (B·H·W,3) and alpha (B·H·W,) from their
+    unblended colors pair_colors (M,2,4): the far pixel gains (t − ½) of the near color, else
+    the near one (½ − t) of the far color (as :func:`antialias_apply`)."""
+    half = flat_proj.dtype.type(0.5)
+    for m in range(lo, hi):
+        t = _crossing(flat_proj, pairs, m, w, h * w)[0]
+        if t > half:
+            q, gain, src, dst = pairs[m, 1], t - half, 0, 1
+        else:
+            q, gain, src, dst = pairs[m, 0], half - t, 1, 0
+        for ch in range(3):
+            rgb[q, ch] += gain * (pair_colors[m, src, ch] - pair_colors[m, dst, ch])
+        alpha[q] += gain * (pair_colors[m, src, 3] - pair_colors[m, dst, 3])
+
+
 @njit(cache=True, error_model="numpy")
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
@@ -2020,7 +2066,6 @@ def _render_forward(
     n_pairs = 0
     mask = _pair_mask(h, w)
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
-    half = dt(0.5)
     n_tex_views = _texture_views(texels, levels)
     for v in range(n_views):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
@@ -2029,41 +2074,42 @@ def _render_forward(
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
         offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
-        for band in range(n_bands):
-            _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid)
+        if antialias:
+            _face_orientation(proj, cw, v, faces, orient, front)
+            _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w)
+        # the pairs of a band's rows are found once the band below is shaded, while its rows
+        # are still in the cache; their unblended colors are taken at once, and they are
+        # blended one band later, when no pair still to be found reads their pixels
+        to_blend = n_pairs
+        for band in range(n_bands + 1):
             row_lo = band * ROWS_PER_BAND
-            _shade_band(
-                v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels,
-                levels, tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez, mode,
-                gray, ambient, face_id, depth, rgb, alpha,
+            if band < n_bands:
+                _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid)
+                _shade_band(
+                    v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels,
+                    levels, tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez,
+                    mode, gray, ambient, face_id, depth, rgb, alpha,
+                )  # fmt: skip
+            if not antialias or band == 0:
+                continue
+            start = n_pairs
+            pairs, n_pairs = _pair_rows(
+                v, face_id[v], depth, proj, faces, topology, orient, front, max_walk, pairs,
+                n_pairs, mask, row_lo - ROWS_PER_BAND, min(row_lo, h),
             )  # fmt: skip
-        if not antialias:
-            continue
-        _face_orientation(proj, cw, v, faces, orient, front)
-        start = n_pairs
-        pairs, n_pairs = _view_pairs(
-            v, face_id[v], depth, proj, faces, topology, orient, front, max_walk, pairs, n_pairs,
-            mask,
-        )  # fmt: skip
-        if pair_colors.shape[0] < pairs.shape[0]:
-            grown = np.empty((pairs.shape[0], 2, 4), rgb.dtype)
-            grown[:start] = pair_colors[:start]
-            pair_colors = grown
-        for m in range(start, n_pairs):  # the unblended colors, before any blend is added
-            for side in range(2):
-                q = pairs[m, side]
-                pair_colors[m, side, 0], pair_colors[m, side, 1] = rgb[q, 0], rgb[q, 1]
-                pair_colors[m, side, 2], pair_colors[m, side, 3] = rgb[q, 2], alpha[q]
-        for m in range(start, n_pairs):
-            t = _crossing(flat_proj, pairs, m, w, h * w)[0]
-            # the far pixel gains (t − ½) of the near color, else the near one (½ − t) of the far
-            if t > half:
-                q, gain, src, dst = pairs[m, 1], t - half, 0, 1
-            else:
-                q, gain, src, dst = pairs[m, 0], half - t, 1, 0
-            for ch in range(3):
-                rgb[q, ch] += gain * (pair_colors[m, src, ch] - pair_colors[m, dst, ch])
-            alpha[q] += gain * (pair_colors[m, src, 3] - pair_colors[m, dst, 3])
+            if pair_colors.shape[0] < pairs.shape[0]:
+                grown = np.empty((pairs.shape[0], 2, 4), rgb.dtype)
+                grown[:start] = pair_colors[:start]
+                pair_colors = grown
+            for m in range(start, n_pairs):  # the unblended colors, before any blend is added
+                for side in range(2):
+                    q = pairs[m, side]
+                    pair_colors[m, side, 0], pair_colors[m, side, 1] = rgb[q, 0], rgb[q, 1]
+                    pair_colors[m, side, 2], pair_colors[m, side, 3] = rgb[q, 2], alpha[q]
+            _blend_pairs(flat_proj, pairs, pair_colors, to_blend, start, w, h, rgb, alpha)
+            to_blend = start
+        if antialias:
+            _blend_pairs(flat_proj, pairs, pair_colors, to_blend, n_pairs, w, h, rgb, alpha)
     return pairs[:n_pairs].copy(), pair_colors[:n_pairs].copy()
 
 
