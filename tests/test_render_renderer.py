@@ -205,6 +205,68 @@ def test_textured_quad_shows_the_checker_cells_where_the_uvs_put_them():
     torch.testing.assert_close(out.rgb[0], tex, atol=1e-4, rtol=0)
 
 
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="needs numba")
+def test_threads_give_the_same_images_and_gradients_as_one_thread():
+    """Views split over threads: the same images bit for bit, and the same gradients w.r.t.
+    tables of one row shared by the views (vertices, colors, texture, light, summed over the
+    threads) and of a row per view (frames, background), with silhouette pairs in every
+    view's share."""
+    from textmesh4d.render.cpu_kernels import view_ranges
+
+    assert view_ranges(5, 2) == [(0, 2), (2, 5)] and view_ranges(3, 8) == [(0, 1), (1, 2), (2, 3)]
+    assert view_ranges(4, 1) == [(0, 4)]
+    v, f = icosphere(3, 0.7)
+    g = torch.Generator().manual_seed(3)
+    n = 5
+    cams = Cameras.orbit(
+        torch.linspace(-20.0, 30.0, n), torch.linspace(0.0, 280.0, n), 2.4, 40.0, (40, 48)
+    ).to(dtype=D64)
+    frames = torch.stack([v * (0.9 + 0.05 * i) for i in range(n)]).to(D64)
+    colors = torch.rand(v.shape[0], 3, generator=g, dtype=D64)
+    tex = torch.rand(16, 16, 3, generator=g, dtype=D64)
+    uvs = torch.rand(v.shape[0], 2, generator=g, dtype=D64)
+    grad = torch.rand(n, 40, 48, 3, generator=g, dtype=D64)
+    cases = [
+        ("shared", v.to(D64), {"vertex_colors": colors, "shading": "lambert"}),
+        ("frames", frames, {"vertex_colors": colors.expand(n, -1, -1), "shading": "albedo"}),
+        ("normal", frames, {"shading": "normal"}),
+        ("texture", v.to(D64), {"uvs": uvs, "texture": tex, "shading": "lambert"}),
+        ("light", v.to(D64), {"shading": "lambert", "light_direction": [0.3, 0.5, 1.0]}),
+    ]
+    for name, verts, kwargs in cases:
+        results = []
+        for threads in (1, 2, 3, 8):
+            inputs = {"vertices": verts.clone().requires_grad_(True)}
+            inputs.update(
+                {k: x.clone().requires_grad_(True) for k, x in kwargs.items() if k != "uvs"
+                 and isinstance(x, torch.Tensor)}
+            )  # fmt: skip
+            light = torch.tensor(kwargs.get("light_direction", [0.0, 0.0, 1.0]), dtype=D64)
+            light.requires_grad_(True)
+            bg = torch.full((n, 40, 48, 3), 0.5, dtype=D64, requires_grad=True)
+            call = {**kwargs, **{k: x for k, x in inputs.items() if k != "vertices"}}
+            if "light_direction" in kwargs:
+                call["light_direction"] = light
+            out = render(
+                inputs["vertices"], f, cams, background=bg, threads=threads, backend="numba",
+                **call,
+            )  # fmt: skip
+            (out.rgb * grad).sum().backward()
+            grads = [x.grad for x in inputs.values()] + [bg.grad]
+            if "light_direction" in kwargs:
+                grads.append(light.grad)
+            results.append((out.rgb.detach(), out.alpha.detach(), grads))
+        rgb, alpha, grads = results[0]
+        assert (alpha % 1 != 0).sum() > 20 * n, name  # blended silhouettes in the views
+        for other_rgb, other_alpha, other_grads in results[1:]:
+            assert torch.equal(other_rgb, rgb) and torch.equal(other_alpha, alpha), name
+            for a, b in zip(grads, other_grads, strict=True):
+                assert a is not None and a.abs().sum() > 0, name
+                torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
+    with pytest.raises(RenderError, match="threads"):
+        render(v, f, cams, threads=0)
+
+
 def test_render_output_fields_and_bad_input():
     v, f = icosphere(1)
     cams = Cameras.orbit(torch.zeros(2), torch.tensor([0.0, 90.0]), 3.0, 40.0, (8, 12))

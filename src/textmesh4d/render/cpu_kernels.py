@@ -54,6 +54,7 @@ and dtype into numba's cache (``cache=True``).
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -2033,15 +2034,17 @@ def _blend_pairs(flat_proj, pairs, pair_colors, lo, hi, w, h, rgb, alpha):
         alpha[q] += gain * (pair_colors[m, src, 3] - pair_colors[m, dst, 3])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def _render_forward(
     hv, faces, resolution, consts, normals, colors, points, eye, light, shade, background,
     topology, max_walk, antialias, uvs, uv_faces, texels, levels, tex_size, rgb, alpha, face_id,
+    v_lo, v_hi,
 ):  # fmt: skip
-    """Render B views into rgb (B·H·W, 3) and alpha (B·H·W,) (antialiased) and face_id
-    (B,H,W) int32 (−1 empty); returns the blended silhouette pairs (M,4) int64 (rows as
-    :func:`.cpu_kernels._view_pairs`) and the unblended colors of their near and far
-    pixels (M,2,4).
+    """Render views v_lo to v_hi − 1 of B into rgb (B·H·W, 3) and alpha (B·H·W,)
+    (antialiased) and face_id (B,H,W) int32 (−1 empty); returns their blended silhouette
+    pairs (M,4) int64 (rows as :func:`.cpu_kernels._view_pairs`, view after view) and the
+    unblended colors of their near and far pixels (M,2,4). It writes only those views'
+    images and runs without the GIL, so threads may render disjoint view ranges at once.
 
     hv (B,V,3) homogeneous pixel coordinates; faces, topology (F,3) int64; resolution (2,)
     int64 (H, W); consts (5,) near, far, 1/far, 1/near, cull; normals, points (B|1,V,3); colors
@@ -2051,7 +2054,7 @@ def _render_forward(
     rows, gives the albedo: uvs (T,2), texels (R,3) and levels (L,3) of
     ``rasterizer.mip_levels`` with R/Σ level sizes views, tex_size (2,) level 0's (W, H).
     """
-    n_views, n_faces = hv.shape[0], faces.shape[0]
+    n_faces = faces.shape[0]
     h, w = resolution[0], resolution[1]
     dt = hv.dtype.type
     mode, gray, ambient = int(shade[0]), dt(shade[1]), dt(shade[2])
@@ -2067,7 +2070,7 @@ def _render_forward(
     mask = _pair_mask(h, w)
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
     n_tex_views = _texture_views(texels, levels)
-    for v in range(n_views):
+    for v in range(v_lo, v_hi):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         t_view = min(v, n_tex_views - 1)
@@ -2381,17 +2384,19 @@ def _face_bary_backward(grad_hv, v, corners, pr, pc, x, y, wc, e):
         grad_hv[v, row, 2] += -(pc * gx + hx) - (pr * gy + hy)
 
 
-@njit(cache=True, error_model="numpy", fastmath={"contract", "reassoc"})
+@njit(cache=True, error_model="numpy", fastmath={"contract", "reassoc"}, nogil=True)
 def _render_backward(
     hv, faces, resolution, normals, colors, points, eye, light, shade, face_id, pairs,
     pair_colors, uvs, uv_faces, texels, levels, tex_size, grad_rgb, grad_alpha, grad_hv,
-    grad_normals, grad_colors, grad_light, grad_texels, grad_background,
+    grad_normals, grad_colors, grad_light, grad_texels, grad_background, v_lo, v_hi,
 ):  # fmt: skip
-    """Gradients of :func:`_render_forward` for grad_rgb (B·H·W, 3) and grad_alpha (B·H·W,)
-    (0 rows: zero): accumulated into grad_hv (B,V,3), grad_normals, grad_colors (like their
-    tables; any (·,V,3) table when colors has no rows), grad_light (like light) and
-    grad_texels (like texels); grad_background (B·H·W, 3) written unless it has 0 rows."""
-    n_views = hv.shape[0]
+    """Gradients of :func:`_render_forward` of views v_lo to v_hi − 1, whose pairs and
+    pair_colors it returned, for grad_rgb (B·H·W, 3) and grad_alpha (B·H·W,) (0 rows: zero):
+    accumulated into grad_hv (B,V,3), grad_normals, grad_colors (like their tables; any
+    (·,V,3) table when colors has no rows), grad_light (like light) and grad_texels (like
+    texels); grad_background (B·H·W, 3) written unless it has 0 rows. It writes grad_hv and
+    grad_background only at those views, and runs without the GIL: threads may take
+    disjoint view ranges at once, each with its own tables shared by views."""
     h, w = resolution[0], resolution[1]
     hw = h * w
     dt = hv.dtype.type
@@ -2460,7 +2465,7 @@ def _render_backward(
     buf_g0, buf_g1 = np.empty(n_buf, hv.dtype), np.empty(n_buf, hv.dtype)
     buf_g2 = np.empty(n_buf, hv.dtype)
     starts = np.empty(w + 1, np.int64)  # a row's stretches (:func:`_row_stretches`)
-    for v in range(n_views):
+    for v in range(v_lo, v_hi):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
@@ -2678,6 +2683,24 @@ def _render_backward(
         grad_light[tl, 2] += glz
 
 
+def view_ranges(n_views: int, threads: int) -> list[tuple[int, int]]:
+    """Contiguous ranges (lo, hi) of n_views views for at most ``threads`` threads, as even as
+    they can be (one range for one thread or one view)."""
+    n = max(1, min(threads, n_views))
+    cuts = [round(i * n_views / n) for i in range(n + 1)]
+    return [(cuts[i], cuts[i + 1]) for i in range(n)]
+
+
+def _run_ranges(kernel, ranges, args):
+    """kernel(*args, lo, hi) for each view range, in threads when there are several (the
+    kernels run without the GIL); their results in the ranges' order."""
+    if len(ranges) == 1:
+        return [kernel(*args(0), *ranges[0])]
+    with ThreadPoolExecutor(len(ranges)) as pool:
+        jobs = [pool.submit(kernel, *args(i), lo, hi) for i, (lo, hi) in enumerate(ranges)]
+        return [job.result() for job in jobs]
+
+
 class RenderPass(torch.autograd.Function):
     """Rasterize, shade, composite and antialias B views in one compiled pass (CPU).
 
@@ -2691,14 +2714,19 @@ class RenderPass(torch.autograd.Function):
     no texture), levels (L,3) long and tex_size (2,) (W, H) of ``rasterizer.mip_levels``,
     consts (5,) near, far, 1/far, 1/near, cull, shade (3,) float64 mode, gray, ambient,
     resolution (H, W), antialias, max_walk, pool (a :class:`.buffers.RenderBuffers` for the
-    images, or None) → rgb (B,H,W,3), alpha (B,H,W,1), face_id (B,H,W) int32 (not
-    differentiable). The albedo: vertex colors, else the texture, else the constant gray.
+    images, or None), threads (the views are split into this many contiguous ranges, each
+    rendered by a thread of its own, forward and backward) → rgb (B,H,W,3), alpha
+    (B,H,W,1), face_id (B,H,W) int32 (not differentiable). The albedo: vertex colors, else
+    the texture, else the constant gray. The images do not depend on the threads; the
+    gradients of tables shared by views (one row, and the texels) are summed over the
+    threads, so they may differ in the last bits.
     """
 
     @staticmethod
     def forward(
         ctx, hv, normals, colors, light, background, texels, faces, topology, points, eye, uvs,
         uv_faces, levels, tex_size, consts, shade, resolution, antialias, max_walk, pool,
+        threads,
     ):  # fmt: skip
         dt = hv.dtype
         b = hv.shape[0]
@@ -2719,12 +2747,16 @@ class RenderPass(torch.autograd.Function):
             t.numpy() for t in tables
         )
         faces_n, topology_n, uv_faces_n, levels_n = (t.numpy() for t in index)
-        pairs, pair_colors = _render_forward(
+        args = (
             hv_n, faces_n, res, consts.to(dt).numpy(), normals_n, colors_n, points_n, eye_n,
             light_n, shade.numpy(), background.detach().to(dt).numpy(), topology_n, max_walk,
             antialias, uvs_n, uv_faces_n, texels_n, levels_n, size_n, rgb.numpy(),
             alpha.numpy(), face_id.numpy(),
         )  # fmt: skip
+        ranges = view_ranges(b, threads)
+        parts = _run_ranges(_render_forward, ranges, lambda _: args)
+        pairs = np.concatenate([part[0] for part in parts])
+        pair_colors = np.concatenate([part[1] for part in parts])
         ctx.save_for_backward(
             *tables,
             index[0],
@@ -2734,7 +2766,7 @@ class RenderPass(torch.autograd.Function):
             torch.from_numpy(pairs),
             torch.from_numpy(pair_colors),
         )
-        ctx.shade, ctx.resolution = shade, res
+        ctx.shade, ctx.resolution, ctx.ranges = shade, res, ranges
         ctx.mark_non_differentiable(face_id)
         # unused outputs (alpha, face_id) get no zero-filled gradient images
         ctx.set_materialize_grads(False)
@@ -2752,16 +2784,46 @@ class RenderPass(torch.autograd.Function):
         g_alpha = hv.new_empty(0) if grad_alpha is None else grad_alpha.reshape(p)
         g_alpha = g_alpha.contiguous().to(hv.dtype)
         grad_hv = torch.zeros_like(hv)
-        # every table gets a gradient table (dropped when not wanted): no branch per pixel
-        grads = [torch.zeros_like(t) for t in (normals, colors, light, texels)]
+        # every table gets a gradient table (dropped when not wanted): no branch per pixel;
+        # a thread writes only its views' rows, so tables shared by views (one row, and the
+        # texels) get one per thread, summed after
+        tables = (normals, colors, light, texels)
+        ranges = ctx.ranges
+        grads = [torch.zeros_like(t) for t in tables]
+        private = [
+            [g] + [torch.zeros_like(g) for _ in ranges[1:]]
+            if len(ranges) > 1 and (t is texels or t.shape[0] != hv.shape[0])
+            else [g] * len(ranges)
+            for t, g in zip(tables, grads, strict=True)
+        ]
         grad_bg = hv.new_zeros((p, 3) if need[4] else (0, 3))
-        _render_backward(
+        # the pairs come view after view: each range takes its own
+        pair_view = pairs[:, 0].numpy() // (p // hv.shape[0])
+        cuts = np.searchsorted(pair_view, [lo for lo, _ in ranges] + [ranges[-1][1]])
+        shared = (
             hv.numpy(), faces.numpy(), ctx.resolution, normals.numpy(), colors.numpy(),
             points.numpy(), eye.numpy(), light.numpy(), ctx.shade.numpy(), face_id.numpy(),
-            pairs.numpy(), pair_colors.numpy(), uvs.numpy(), uv_faces.numpy(), texels.numpy(),
-            levels.numpy(), size.numpy(), g_rgb.numpy(), g_alpha.numpy(), grad_hv.numpy(),
-            *(t.numpy() for t in grads), grad_bg.numpy(),
         )  # fmt: skip
+        rest = (
+            uvs.numpy(), uv_faces.numpy(), texels.numpy(), levels.numpy(), size.numpy(),
+            g_rgb.numpy(), g_alpha.numpy(), grad_hv.numpy(),
+        )  # fmt: skip
+        _run_ranges(
+            _render_backward,
+            ranges,
+            lambda i: (
+                *shared,
+                pairs[cuts[i] : cuts[i + 1]].numpy(),
+                pair_colors[cuts[i] : cuts[i + 1]].numpy(),
+                *rest,
+                *(own[i].numpy() for own in private),
+                grad_bg.numpy(),
+            ),
+        )
+        for g, own in zip(grads, private, strict=True):
+            for extra in own[1:]:
+                if extra is not g:
+                    g += extra
         out = [t if need[i] else None for i, t in zip((1, 2, 3, 5), grads, strict=True)]
         bg = grad_bg.reshape(*face_id.shape, 3) if need[4] else None
-        return grad_hv, out[0], out[1], out[2], bg, out[3], *([None] * 14)
+        return grad_hv, out[0], out[1], out[2], bg, out[3], *([None] * 15)

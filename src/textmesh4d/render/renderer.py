@@ -114,6 +114,7 @@ def render(
     cull_backfaces: bool = False,
     backend: Backend = "auto",
     buffers: RenderBuffers | None = None,
+    threads: int | None = None,
 ) -> RenderOutput:
     """Render a triangle mesh from B cameras.
 
@@ -141,11 +142,21 @@ def render(
     buffers: a :class:`~textmesh4d.render.RenderBuffers` that a loop passes to each of its
     calls: the compiled CPU path then writes its images into the memory of earlier images
     that are no longer referenced, instead of fresh pages (about 0.8 ms per 512² view).
+
+    threads: CPU threads of the compiled CPU path, each rendering a contiguous share of the
+    views, forward and backward (None: ``torch.get_num_threads()``, so ``torch.set_num_threads``
+    governs it as it does PyTorch's own operations). The images are the same for any count;
+    gradients of tables shared by the views are summed over the threads (the last bits may
+    differ). One view takes one thread.
     """
     if not isinstance(cameras, Cameras):
         raise RenderError(f"cameras must be a Cameras batch, got {type(cameras).__name__}")
     if buffers is not None and not isinstance(buffers, RenderBuffers):
         raise RenderError(f"buffers must be a RenderBuffers, got {type(buffers).__name__}")
+    if threads is None:
+        threads = torch.get_num_threads()
+    elif isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise RenderError(f"threads must be a positive integer or None, got {threads!r}")
     if shading not in SHADING_MODES:
         raise RenderError(f"unknown shading {shading!r} (one of {', '.join(SHADING_MODES)})")
     if not isinstance(vertices, Tensor) or not vertices.is_floating_point():
@@ -194,7 +205,7 @@ def render(
         raster.check_face_indices(faces, verts.shape[1])
         rgb, alpha, geometry = _render_compiled(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
-            cull_backfaces, textured, buffers,
+            cull_backfaces, textured, buffers, threads,
         )  # fmt: skip
     else:
         rgb, alpha, geometry = _render_fragments(
@@ -228,6 +239,7 @@ def _render_compiled(
     cull,
     textured,
     pool,
+    threads,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
     """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
     (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
@@ -264,6 +276,7 @@ def _render_compiled(
         antialias,
         raster.MAX_WALK,
         pool,
+        threads,
     )
 
     def geometry() -> tuple[Tensor, Tensor, Tensor]:
