@@ -16,6 +16,9 @@ call, whose pages the system zeroes first).
 
 Times on CPU are the worker's CPU time (``time.process_time``, one thread by default), so
 other load on a shared machine does not inflate them; on CUDA, wall time after a sync.
+``--threads N --clock wall`` measures wall time instead, with our compiled CPU path
+rendering its views in N threads (``render``'s ``threads``, torch's thread count by
+default); DEODR renders in one thread whatever N is.
 And, when ``deodr`` imports, DEODR's ``Scene3D.render`` / ``render_backward`` on the same
 meshes and views (CPU, one view at a time, its default back-face culling and edge
 overdraw antialiasing). Every case runs in a fresh process with the given number of
@@ -32,6 +35,7 @@ whose neighbours steal time in bursts, the fastest run is the stable statistic.
     python benchmarks/render.py --backend torch  # the PyTorch rasterizer on CPU (numba: compiled)
     python benchmarks/render.py --cull-backfaces # ours without faces seen from behind, as DEODR
     python benchmarks/render.py --fresh-buffers  # ours without a RenderBuffers pool
+    python benchmarks/render.py --threads 2 --clock wall   # wall time, views in 2 threads
     python benchmarks/render.py --texture 256    # ours textured (mip-mapped 256² texture, gradients
                                                  # w.r.t. vertices and texels); no DEODR column
 """
@@ -102,6 +106,7 @@ def _worker(
     cull: bool = False,
     texture: int = 0,
     fresh: bool = False,
+    wall: bool = False,
 ) -> dict:
     import torch
 
@@ -112,7 +117,7 @@ def _worker(
         importlib.import_module("textmesh4d.render.cpu_kernels")
     before = _peak_rss_mib()
     # on CPU the worker's own CPU time: other load on a shared machine does not count
-    clock = time.perf_counter if device.startswith("cuda") else time.process_time
+    clock = time.perf_counter if device.startswith("cuda") or wall else time.process_time
     if method == "ours":
         from textmesh4d.render import RenderBuffers, render
 
@@ -196,6 +201,7 @@ def _worker(
         "cull_backfaces": cull if method == "ours" else True,
         "texture": texture if method == "ours" else 0,
         "buffers": ("fresh" if fresh else "pool") if method == "ours" else None,
+        "clock": "wall" if device.startswith("cuda") or wall else "cpu",
         "peak_mib": peak,
     }
 
@@ -213,6 +219,7 @@ def _run_case(method: str, target_faces: int, resolution: int, batch: int, args)
     cmd += ["--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
     cmd += ["--backend", args.backend] + (["--cull-backfaces"] if args.cull_backfaces else [])
     cmd += ["--texture", str(args.texture)] + (["--fresh-buffers"] if args.fresh_buffers else [])
+    cmd += ["--clock", args.clock]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
@@ -265,7 +272,18 @@ def main(argv: list[str] | None = None) -> int:
         default="median",
         help="what the table shows of the timed runs (the JSON has both)",
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads per worker (also our compiled CPU path's threads over the views)",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("cpu", "wall"),
+        default="cpu",
+        help="CPU time of the worker (all its threads) or wall time (CUDA: always wall)",
+    )
     parser.add_argument("--device", default="cpu", help="device of our renderer (cpu, cuda)")
     parser.add_argument(
         "--backend",
@@ -312,6 +330,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.cull_backfaces,
                     args.texture,
                     args.fresh_buffers,
+                    args.clock == "wall",
                 )
             )
         )
@@ -345,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{'back faces culled' if args.cull_backfaces else 'both windings drawn'}, "
           f"{f'{args.texture}² texture' if args.texture else 'vertex colors'}, "
           f"{'fresh images' if args.fresh_buffers else 'images from a RenderBuffers pool'}, "
-          f"{args.stat} of {args.repeats} runs, best of {args.rounds} round(s)")  # fmt: skip
+          f"{args.clock} time, {args.stat} of {args.repeats} runs, "
+          f"best of {args.rounds} round(s)")  # fmt: skip
     print(header)
     print("-" * len(header))
     # each round runs every case (ours, then DEODR once per mesh and size: its per-frame cost
@@ -399,6 +419,7 @@ def main(argv: list[str] | None = None) -> int:
             args.json,
             {
                 "threads": args.threads,
+                "clock": args.clock,
                 "device": args.device,
                 "backend": args.backend,
                 "cull_backfaces": args.cull_backfaces,
