@@ -15,10 +15,11 @@ for float32/float64 CPU tensors; the PyTorch code in :mod:`.rasterizer` is the r
 - :class:`Composite` — fragments over the background with an alpha channel.
 - :class:`GeometryImage` — the dense normal and depth images of the fragments.
 - :class:`VertexNormals` — area-weighted unit vertex normals, with a compiled backward.
-- :class:`RenderPass` — the facade's whole render for vertex colors or a constant albedo:
-  rasterization, shading, compositing and antialiasing in one forward kernel, view by view
-  and band by band, and one backward kernel; no fragment arrays or intermediate images
-  (see the section above :func:`_project`).
+- :class:`RenderPass` — the facade's whole render for vertex colors, a texture or a constant
+  albedo: rasterization, shading, compositing and antialiasing in one forward kernel, view
+  by view and band by band, and one backward kernel, each on a range of views (threads
+  take disjoint ranges); no fragment arrays or intermediate images (see the section above
+  :func:`_project`).
 
 :func:`zbuffer` follows exactly the coverage and depth rules of the PyTorch path
 (``rasterizer._zbuffer``), evaluated in the same floating-point operations in the same
@@ -42,12 +43,13 @@ order, so both give the same face ids bit for bit:
   faces (zero determinant) and faces with non-finite coefficients are dropped; with culling
   on, so are faces in front of the eye that wind clockwise in the image (det > 0).
 
-The kernels are serial. The z-buffer is organised as independent tasks (views × bands of
-8 rows, each owning its rows), ready for ``prange``, but with numba's default OpenMP
-threading layer every parallel region next to PyTorch's own OpenMP cost about 30 ms of CPU
-and wall time per call on the development machine (2 cores, torch at one thread): five times
-a whole 128² render. The workqueue layer avoids that, but it is process-wide configuration.
-Serial kernels also compile in about half the time. Kernels are compiled once per machine
+The kernels are serial; :class:`RenderPass` runs its two kernels, which release the GIL, on
+contiguous ranges of views in threads of its own (:func:`view_ranges`). numba's ``prange``
+is not used: with its default OpenMP threading layer every parallel region next to
+PyTorch's own OpenMP cost about 30 ms of CPU and wall time per call on the development
+machine (2 cores, torch at one thread), five times a whole 128² render; the workqueue layer
+avoids that, but it is process-wide configuration. Serial kernels also compile in about
+half the time. Kernels are compiled once per machine
 and dtype into numba's cache (``cache=True``).
 """
 
