@@ -151,7 +151,9 @@ ForceRunOption = Annotated[
 ThreadsOption = Annotated[
     int | None,
     typer.Option(
-        "--threads", help="CPU threads for torch (default: torch's; 1 suits a busy machine)."
+        "--threads",
+        help="CPU threads for torch and the renderer's views (default: torch's; 1 suits a "
+        "busy machine).",
     ),
 ]
 QuietOption = Annotated[bool, typer.Option("--quiet", help="No progress bar.")]

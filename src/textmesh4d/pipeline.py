@@ -139,8 +139,9 @@ class PipelineConfig:
     """Metrics."""
 
     threads: int = param(0, ge=0)
-    """CPU threads of torch for the run (0: torch's default, read at the start); a fixed count is
-    what makes CPU runs repeat bit for bit."""
+    """CPU threads of torch for the run, which the compiled CPU renderer also takes for its
+    views (0: torch's default, read at the start); a fixed count is what makes CPU runs repeat
+    bit for bit."""
 
     def check(self) -> None:
         if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
