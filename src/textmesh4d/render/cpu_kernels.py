@@ -1751,12 +1751,14 @@ def _texture_views(texels, levels):
 
 
 @njit(cache=True, inline="always")
-def _project(hv):
-    """(proj (B,V,2), cw (B,V)): vertices in pixels (X/w, Y/w; X, Y where w ≤ 0) and clip w."""
+def _project(hv, v_lo, v_hi):
+    """(proj (B,V,2), cw (B,V)): vertices in pixels (X/w, Y/w; X, Y where w ≤ 0) and clip w,
+    filled for views v_lo to v_hi − 1 only (a kernel's range; the other views' rows are
+    left unset: each thread projects its own views)."""
     n_views, n_verts = hv.shape[0], hv.shape[1]
     proj = np.empty((n_views, n_verts, 2), hv.dtype)
     cw = np.empty((n_views, n_verts), hv.dtype)
-    for v in range(n_views):
+    for v in range(v_lo, v_hi):
         for i in range(n_verts):
             w = hv[v, i, 2]
             d = w if w > 0 else hv.dtype.type(1.0)
@@ -2063,7 +2065,7 @@ def _render_forward(
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
     coef, span, boxes, valid, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
     depth = np.empty((h, w), hv.dtype)  # the current view's depth, for the pairs' near side
-    proj, cw = _project(hv)
+    proj, cw = _project(hv, v_lo, v_hi)
     flat_proj = proj.reshape((-1, 2))
     orient = np.zeros(n_faces, hv.dtype)
     front = np.zeros(n_faces, np.bool_)
@@ -2410,7 +2412,7 @@ def _render_backward(
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     n_tex_views = _texture_views(texels, levels)
     n_levels, tex_w, tex_h = levels.shape[0], tex_size[0], tex_size[1]
-    proj, _ = _project(hv)
+    proj, _ = _project(hv, v_lo, v_hi)
     flat_proj = proj.reshape((-1, 2))
     # silhouettes first: the blend's gradient w.r.t. the edge ends, and w.r.t. the
     # unblended colors of the near and the far pixel of each pair, merged below view by view
