@@ -80,9 +80,6 @@ SHADE_LANES = 8
 """Pixels of a run the shading computes at once, branch-free (runs are a few pixels long:
 wider chunks waste more lanes than they save)."""
 
-FACE_PLANES = 35
-"""Values per face of the forward's shading planes (:func:`_store_face_planes`)."""
-
 
 @njit(cache=True, inline="always")
 def _ceil(x):
@@ -1724,8 +1721,7 @@ class VertexNormals(torch.autograd.Function):
 # 1. z-buffer of the band (:func:`.cpu_kernels._raster_band`, the same coverage and depth
 #    rules, so the same face ids bit for bit);
 # 2. the band's shading (:func:`_shade_band`), run by run (the pixels of a row showing one
-#    face; its planes set up once per face and view, :func:`_store_face_planes`, and
-#    shifted to each run), :data:`SHADE_LANES` pixels at a time
+#    face: :func:`_run_start`, :func:`_plane3`), :data:`SHADE_LANES` pixels at a time
 #    (:func:`_run_pixel`, :func:`_shade_color`), written straight into the (B,H,W,3) color and
 #    (B,H,W,1) alpha images, or the background where no face is;
 # 3. per view: the silhouette pairs (:func:`.cpu_kernels._view_pairs`) and the analytic
@@ -1901,59 +1897,16 @@ def _lane_color(mode, t, s0, s1, z0, z1, pn, pp, pa, has_colors, gray, ambient, 
     return depth, ar * scale, ag * scale, ab * scale
 
 
-@njit(cache=True, inline="always")
-def _put3(table, f, j, values):
-    """table[f, j:j + 3] = values (3)."""
-    table[f, j], table[f, j + 1], table[f, j + 2] = values[0], values[1], values[2]
-
-
-@njit(cache=True, inline="always")
-def _store_face_planes(hv, faces, f, v, r, c, normals, points, albedo, tn, tp, ta, out):
-    """Store into out[f] (:data:`FACE_PLANES`) face f's planes in view v, referred to pixel
-    (r, c): the :func:`_face_plane3` triples (barycentric numerator at the pixel, steps per
-    column and per row) of its normal, point and albedo (rows tn, tp, ta of their tables),
-    then those of Σd_i and of Σd_i·w_i (the depth's numerator), then c and r. A run of the
-    face at (r', c') has the numerator plus (c' − c) and (r' − r) steps (:func:`_plane3`'s
-    pairs), in fewer operations than its own :func:`_run_start` and :func:`_run_planes`.
-    Written out (no loop over a tuple: its variable index costs a branch per element)."""
-    a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = _run_start(
-        hv, faces, f, v, r, c
-    )
-    # the edge functions' steps per row: ∂d_i/∂y = w_j·x_k − x_j·w_k
-    s_row = (wb * x2 - x1 * wk, wk * x0 - x2 * wa, wa * x1 - x0 * wb)
-    d, q = (d0, d1, d2), (q0, q1, q2)
-    _put3(out, f, 0, _face_plane(normals, tn, a, b, k, d, q, s_row, 0))
-    _put3(out, f, 3, _face_plane(normals, tn, a, b, k, d, q, s_row, 1))
-    _put3(out, f, 6, _face_plane(normals, tn, a, b, k, d, q, s_row, 2))
-    _put3(out, f, 9, _face_plane(points, tp, a, b, k, d, q, s_row, 0))
-    _put3(out, f, 12, _face_plane(points, tp, a, b, k, d, q, s_row, 1))
-    _put3(out, f, 15, _face_plane(points, tp, a, b, k, d, q, s_row, 2))
-    _put3(out, f, 18, _face_plane(albedo, ta, a, b, k, d, q, s_row, 0))
-    _put3(out, f, 21, _face_plane(albedo, ta, a, b, k, d, q, s_row, 1))
-    _put3(out, f, 24, _face_plane(albedo, ta, a, b, k, d, q, s_row, 2))
-    _put3(out, f, 27, (d0 + d1 + d2, q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2]))
-    depth_plane = (
-        d0 * wa + d1 * wb + d2 * wk,
-        q0 * wa + q1 * wb + q2 * wk,
-        s_row[0] * wa + s_row[1] * wb + s_row[2] * wk,
-    )
-    _put3(out, f, 30, depth_plane)
-    out[f, 33], out[f, 34] = c, r
-
-
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
 def _shade_band(
     v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels, levels,
     tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez, mode, gray, ambient,
-    face_id, depth, rgb, alpha, face_planes, face_view,
+    face_id, depth, rgb, alpha,
 ):  # fmt: skip
     """Shade the band of rows from row_lo of view v from its z-buffer fid (ROWS_PER_BAND,
     ≥ W) into face_id (B,H,W), depth (H,W) (view depth, inf where empty), rgb (B·H·W,3) and
     alpha (B·H·W,) (tables as :func:`_render_forward`; tn, tc, tp, t_view their rows of view
-    v; the light (lx, ly, lz) and eye (ex, ey, ez) of view v). face_planes (F,
-    :data:`FACE_PLANES`) and face_view (F,) int64 hold the planes of the faces already shaded
-    in view face_view[f] (:func:`_store_face_planes`; without a texture), kept from band to
-    band of a view.
+    v; the light (lx, ly, lz) and eye (ex, ey, ez) of view v).
 
     Its own kernel so that it may fuse multiply-adds (fastmath "contract") while the z-buffer
     keeps the PyTorch path's rounding: it calls only inlined helpers (see the note above
@@ -2001,14 +1954,14 @@ def _shade_band(
                         rgb[p, 2] = background[vv, rr, cc, 2]
                 continue
             # a run of pixels showing face f: attributes are linear along it in the
-            # barycentric numerators
+            # barycentric numerators, set up once per run
+            a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = _run_start(
+                hv, faces, f, v, r, c
+            )
+            pn, pp, pa = _run_planes(
+                normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
+            )
             if textured:  # texture lookups (gathers, wrapping) stay one pixel at a time
-                a, b, k, _, _, x0, x1, x2, y0, y1, y2, d0, d1, d2, q0, q1, q2, wa, wb, wk = (
-                    _run_start(hv, faces, f, v, r, c)
-                )
-                pn, pp, pa = _run_planes(
-                    normals, points, albedo, tn, tp, ta, a, b, k, d0, d1, d2, q0, q1, q2
-                )
                 # the edge functions' steps per row (constant along the run)
                 e0r, e1r, e2r = wb * x2 - wk * x1, wk * x0 - wa * x2, wa * x1 - wb * x0
                 uvp = _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, e0r, e1r, e2r)
@@ -2039,33 +1992,8 @@ def _shade_band(
             # SHADE_LANES pixels at a time, branch-free (vector instructions), into buf;
             # then the run's pixels are copied out. One loop per shading mode (a literal
             # mode in :func:`_lane_color`): each computes only what its mode needs.
-            # the face's planes, set up at its first run of the view (its first pixel in
-            # row-major order, the backward's reference pixel too), shifted to this run
-            fu = np.uint64(f)  # (unsigned: no wraparound selects)
-            if face_view[fu] != v:
-                _store_face_planes(
-                    hv, faces, f, v, r, c, normals, points, albedo, tn, tp, ta, face_planes
-                )
-                face_view[fu] = v
-            fp = face_planes
-            col, row = dt(c) - fp[fu, 33], dt(r) - fp[fu, 34]
-            pn = (
-                fp[fu, 0] + col * fp[fu, 1] + row * fp[fu, 2], fp[fu, 1],
-                fp[fu, 3] + col * fp[fu, 4] + row * fp[fu, 5], fp[fu, 4],
-                fp[fu, 6] + col * fp[fu, 7] + row * fp[fu, 8], fp[fu, 7],
-            )  # fmt: skip
-            pp = (
-                fp[fu, 9] + col * fp[fu, 10] + row * fp[fu, 11], fp[fu, 10],
-                fp[fu, 12] + col * fp[fu, 13] + row * fp[fu, 14], fp[fu, 13],
-                fp[fu, 15] + col * fp[fu, 16] + row * fp[fu, 17], fp[fu, 16],
-            )  # fmt: skip
-            pa = (
-                fp[fu, 18] + col * fp[fu, 19] + row * fp[fu, 20], fp[fu, 19],
-                fp[fu, 21] + col * fp[fu, 22] + row * fp[fu, 23], fp[fu, 22],
-                fp[fu, 24] + col * fp[fu, 25] + row * fp[fu, 26], fp[fu, 25],
-            )  # fmt: skip
-            s0, s1 = fp[fu, 27] + col * fp[fu, 28] + row * fp[fu, 29], fp[fu, 28]
-            z0, z1 = fp[fu, 30] + col * fp[fu, 31] + row * fp[fu, 32], fp[fu, 31]
+            s0, s1 = d0 + d1 + d2, q0 + q1 + q2
+            z0, z1 = d0 * wa + d1 * wb + d2 * wk, q0 * wa + q1 * wb + q2 * wk
             for start in range(c, end, SHADE_LANES):
                 t0 = dt(start - c)
                 if mode == 1:
@@ -2146,9 +2074,6 @@ def _render_forward(
     mask = _pair_mask(h, w)
     pair_colors = np.empty((1024, 2, 4), rgb.dtype)
     n_tex_views = _texture_views(texels, levels)
-    # the shading planes of the faces seen so far in view face_view[f] (see _shade_band)
-    face_planes = np.empty((n_faces, FACE_PLANES), hv.dtype)
-    face_view = np.full(n_faces, -1, np.int64)
     for v in range(v_lo, v_hi):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
         tp, tl = min(v, points.shape[0] - 1), min(v, light.shape[0] - 1)
@@ -2170,7 +2095,7 @@ def _render_forward(
                 _shade_band(
                     v, row_lo, fid, hv, faces, normals, colors, points, uvs, uv_faces, texels,
                     levels, tex_size, background, tn, tc, tp, t_view, lx, ly, lz, ex, ey, ez,
-                    mode, gray, ambient, face_id, depth, rgb, alpha, face_planes, face_view,
+                    mode, gray, ambient, face_id, depth, rgb, alpha,
                 )  # fmt: skip
             if not antialias or band == 0:
                 continue
