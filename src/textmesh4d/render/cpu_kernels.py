@@ -770,8 +770,9 @@ def _mark_row_span(mask, r, x_lo, x_hi, w):
 
 @njit(cache=True)
 def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
-    """Set mask (H, ≥W) uint8 at the pixels of (H, W) images whose center is within (Chebyshev) distance
-    1 + MARK_MARGIN of a silhouette edge of view v: an edge of a face in front of the eye
+    """Mark in mask (:func:`_pair_mask`, via :func:`_mark_row_span`) the pixels of (H, W)
+    images whose center is within (Chebyshev) distance 1 + MARK_MARGIN of a silhouette edge
+    of view v: an edge of a face in front of the eye
     whose neighbor across it is missing, not in front, or winds the other way (orient, front
     of :func:`_face_orientation`) — the only edges where :func:`_view_pairs`' walk leaves the
     surface. A pair's segment crosses such an edge within one pixel of both its centers, so
@@ -937,8 +938,9 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     faces, at most max_walk) before it reaches the farther pixel's face; horizontal pairs keep
     steep edges, vertical pairs flat ones. orient, front (F,): of view v
     (:func:`_face_orientation`). Only pairs whose first pixel is near a silhouette edge are
-    tested (:func:`_mark_silhouettes`); mask (H, W rounded up to 8) uint8 comes and is left
-    all zero. The pairs come in :func:`_pair_rows`' order for all rows at once.
+    tested (:func:`_mark_silhouettes`); mask (:func:`_pair_mask`) comes and is left all
+    zero, its rows' indexes too. The pairs come in :func:`_pair_rows`' order for all rows at
+    once.
     """
     _mark_silhouettes(v, proj, faces, topology, orient, front, mask, face_id.shape[1])
     return _pair_rows(
@@ -1859,8 +1861,8 @@ def _row_stretches(ids, v, r, w, starts):
 @njit(cache=True, inline="always")
 def _lane_color(mode, t, s0, s1, z0, z1, pn, pp, pa, has_colors, gray, ambient, light, eye):
     """(depth, r, g, b) at step t of a run, as :func:`_run_pixel` and :func:`_shade_color` give
-    them (the albedo: the vertex colors' plane pa over Σd, or gray), with fewer operations: the run's planes pn, pp, pa
-    (:func:`_plane3`), the sums' planes ``Σd_i + t·Σq_i = s0 + t·s1`` and
+    them (the albedo: the vertex colors' plane pa over Σd, or gray), with fewer operations:
+    the run's planes pn, pp, pa (:func:`_plane3`), the sums' planes ``Σd_i + t·Σq_i = s0 + t·s1`` and
     ``Σ(d_i + t·q_i)·w_i = z0 + t·z1`` (depth = that over the first), light (lx, ly, lz),
     eye (ex, ey, ez). Called with a literal mode, so each caller's loop keeps only its mode.
 
