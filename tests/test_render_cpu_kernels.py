@@ -136,7 +136,7 @@ def test_silhouette_mask_keeps_every_pair_of_the_full_scan():
         orient = np.zeros(faces.shape[0], proj.dtype)
         front = np.zeros(faces.shape[0], np.bool_)
         for view in range(b):
-            cpu_kernels._face_orientation(proj, cw.numpy(), view, faces_n, orient, front)
+            cpu_kernels._face_orientation(proj[view], cw[view].numpy(), faces_n, orient, front)
             found = []
             every = cpu_kernels._pair_mask(h, w)
             for r in range(h):
@@ -144,7 +144,7 @@ def test_silhouette_mask_keeps_every_pair_of_the_full_scan():
             assert every[:, :w].all()
             for mask in (cpu_kernels._pair_mask(h, w), every):
                 pairs, n = cpu_kernels._view_pairs(
-                    view, face_id[view], depth[view], proj, faces_n, topology, orient, front,
+                    view, face_id[view], depth[view], proj[view], faces_n, topology, orient, front,
                     32, np.empty((8, 4), np.int64), 0, mask,
                 )  # fmt: skip
                 found.append(pairs[:n])
@@ -376,6 +376,55 @@ def test_one_pass_backward_of_faces_spanning_many_rows_equals_the_torch_path(wit
     face_id = render(v, f, cams.to(dtype=torch.float32)).face_id
     rows_per_face = [int((face_id[0] == k).any(dim=1).sum()) for k in face_id[0].unique() if k >= 0]
     assert max(rows_per_face) >= 10  # the faces do span many rows
+
+
+def test_one_pass_render_with_more_silhouette_pairs_than_its_first_room_equals_the_torch_path(
+    monkeypatch,
+):
+    """A field of 24×24 separate small triangles (each with an outline of its own, some
+    tilted toward the camera) gives more silhouette pairs than the forward makes room for at
+    first (2·(H + W) per view, and 1024), so the pair arrays grow while views are rendered:
+    images and gradients against the PyTorch path, with several threads too."""
+    from textmesh4d.render import cpu_kernels
+
+    n, res = 24, (64, 64)
+    g = torch.Generator().manual_seed(21)
+    ij = torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1)
+    centers = (ij.reshape(-1, 2).double() + 0.5) / n * 1.8 - 0.9
+    corners = 2.2 * torch.tensor([[-0.3, -0.3, 0.0], [0.35, -0.25, 0.0], [-0.2, 0.3, 0.0]]) / n
+    tilt = 0.5 * torch.rand(n * n, 1, 1, dtype=torch.float64, generator=g)
+    v = torch.cat([centers, torch.zeros(n * n, 1, dtype=torch.float64)], -1)[:, None] + corners
+    v[:, :, 2] = v[:, :, 2] + tilt[:, :, 0] * v[:, :, 0]
+    v = v.reshape(-1, 3)
+    f = torch.arange(3 * n * n).reshape(-1, 3)
+    cams = Cameras.orbit(torch.tensor([0.0, 25.0]), torch.tensor([0.0, 30.0]), 2.4, 45.0, res).to(
+        dtype=torch.float64
+    )
+    colors = torch.rand(v.shape[0], 3, dtype=torch.float64, generator=g)
+    found = []
+    forward = cpu_kernels._render_forward
+
+    def counting(*args):
+        out = forward(*args)
+        found.append((args[-1] - args[-2], out[2]))  # views of the range, pairs found
+        return out
+
+    monkeypatch.setattr(cpu_kernels, "_render_forward", counting)
+
+    def make_inputs():
+        return {
+            "vertices": v.clone().requires_grad_(True),
+            "vertex_colors": colors.clone().requires_grad_(True),
+        }
+
+    for threads in (1, 2):
+        results = _render_both(
+            make_inputs, faces=f, cameras=cams, shading="lambert", threads=threads
+        )
+        for ref, fast in zip(results["torch"], results["numba"], strict=True):
+            torch.testing.assert_close(fast.detach(), ref.detach(), rtol=1e-9, atol=1e-10)
+    first_room = [views * 2 * (res[0] + res[1]) + 1024 for views, _ in found]
+    assert all(m > room for (_, m), room in zip(found, first_room, strict=True)), found
 
 
 def _textured_parity(v, f, cams, uvs, tex, *, uv_grad=False, shading="lambert"):

@@ -19,7 +19,7 @@ for float32/float64 CPU tensors; the PyTorch code in :mod:`.rasterizer` is the r
   albedo: rasterization, shading, compositing and antialiasing in one forward kernel, view
   by view and band by band, and one backward kernel, each on a range of views (threads
   take disjoint ranges); no fragment arrays or intermediate images (see the section above
-  :func:`_project`).
+  :func:`_texture_views`).
 
 :func:`zbuffer` follows exactly the coverage and depth rules of the PyTorch path
 (``rasterizer._zbuffer``), evaluated in the same floating-point operations in the same
@@ -80,6 +80,12 @@ SHADE_LANES = 8
 """Pixels of a run the shading computes at once, branch-free (runs are a few pixels long:
 wider chunks waste more lanes than they save)."""
 
+DEPTH_RING_ROWS = 2 * ROWS_PER_BAND
+"""Rows of the render's depth ring (image row r at row r & DEPTH_RING_MASK): the pairs of a
+band are found once the band below is shaded, so two bands' depths are read at once."""
+DEPTH_RING_MASK = DEPTH_RING_ROWS - 1
+assert DEPTH_RING_ROWS & DEPTH_RING_MASK == 0, "the ring's rows are indexed by a bit mask"
+
 
 @njit(cache=True, inline="always")
 def _ceil(x):
@@ -136,11 +142,12 @@ prefetches."""
 
 
 @njit(cache=True)
-def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
+def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid, members):
     """Set up every face f of view v as row f of coef (F,13), span (F,12) float64, boxes (F,4)
     and valid (F,), and bin the valid faces into bands: the CSR (offsets, members) of
-    :func:`_bin_bands`. A face is not valid when it draws nothing: outside [near, far],
-    degenerate, non-finite, culled or no pixel center in its box.
+    :func:`_bin_bands` (which takes the members work array and may return a larger one). A
+    face is not valid when it draws nothing: outside [near, far], degenerate, non-finite,
+    culled or no pixel center in its box.
 
     coef: the oriented edge coefficients ``E_i = h_j × h_k`` (coefficient of x, of y,
     constant; edge i opposite corner i; image-centered pixel coordinates), the
@@ -242,15 +249,18 @@ def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid):
                 else:
                     span[f, 6 + i], span[f, 9 + i] = slope, at0 + margin
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    return _bin_bands(boxes, valid, n_faces, n_bands)
+    return _bin_bands(boxes, valid, n_faces, n_bands, members)
 
 
 @njit(cache=True)
-def _bin_bands(boxes, valid, n_faces, n_bands):
+def _bin_bands(boxes, valid, n_faces, n_bands, members):
     """(offsets (2·n_bands+1,), members) CSR lists of the valid faces (valid (F,), boxes
     (F,4)) per band of :data:`ROWS_PER_BAND` rows: band b's :data:`FRONT` faces are members
     offsets[2b] to offsets[2b+1], its :data:`BACK` faces from there to offsets[2b+2], each
-    in index order."""
+    in index order. members (N,) int64 is written when it has room for all, else a larger
+    array is made and returned instead: a caller that passes the returned array to the
+    next view's call allocates once, not per view (each fresh block of this size costs page
+    faults)."""
     counts = np.zeros(2 * n_bands + 1, np.int64)
     for f in range(n_faces):
         if valid[f]:
@@ -258,7 +268,8 @@ def _bin_bands(boxes, valid, n_faces, n_bands):
             for band in range(boxes[f, 1] // ROWS_PER_BAND, boxes[f, 3] // ROWS_PER_BAND + 1):
                 counts[2 * band + slot] += 1
     offsets = np.cumsum(counts)
-    members = np.empty(offsets[-1], np.int64)
+    if members.shape[0] < offsets[-1]:
+        members = np.empty(max(offsets[-1], 2 * members.shape[0]), np.int64)
     fill = offsets[:-1].copy()
     for f in range(n_faces):
         if valid[f]:
@@ -391,13 +402,14 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
 @njit(cache=True)
 def _zbuffer_workspace(hv, n_faces, w):
     """Work arrays of the z-buffer for F faces and W columns: coef (F,13), span (F,12), boxes
-    (F,4), valid (F,) (see :func:`_setup_view`), the column centers (W + LANES,) and the band's
-    inverse depths and face ids (ROWS_PER_BAND, W + LANES)."""
+    (F,4), valid (F,), members (4·F,) (see :func:`_setup_view`), the column centers
+    (W + LANES,) and the band's inverse depths and face ids (ROWS_PER_BAND, W + LANES)."""
     return (
         np.empty((n_faces, 13), hv.dtype),
         np.empty((n_faces, 12), np.float64),
         np.empty((n_faces, 4), np.int64),
         np.zeros(n_faces, np.int8),
+        np.empty(4 * n_faces, np.int64),
         column_centers(w, hv),
         np.empty((ROWS_PER_BAND, w + LANES), np.float32),
         np.empty((ROWS_PER_BAND, w + LANES), np.int32),
@@ -428,11 +440,13 @@ def zbuffer(hv, faces, resolution, consts):
     n_views, n_faces = hv.shape[0], faces.shape[0]
     h, w = resolution[0], resolution[1]
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    coef, span, boxes, valid, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
+    coef, span, boxes, valid, members, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
     face_id = np.empty((n_views, h, w), np.int32)
     n_covered = 0
     for v in range(n_views):
-        offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
+        offsets, members = _setup_view(
+            hv, faces, v, resolution, consts, coef, span, boxes, valid, members
+        )
         for band in range(n_bands):
             _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid)
             row_lo = band * ROWS_PER_BAND
@@ -734,17 +748,17 @@ def _adjacent_alike(fa, fb, topology, orient):
 
 
 @njit(cache=True)
-def _face_orientation(proj, cw, v, faces, orient, front):
-    """Fill orient (F,) with each face's winding in view v's image (+1, −1, 0 degenerate) and
-    front (F,) with whether all its corners are in front of the eye; proj (B,V,2) projected
-    vertices in pixels, cw (B,V) clip w."""
+def _face_orientation(proj, cw, faces, orient, front):
+    """Fill orient (F,) with each face's winding in a view's image (+1, −1, 0 degenerate) and
+    front (F,) with whether all its corners are in front of the eye; proj (V,2) the view's
+    projected vertices in pixels, cw (V,) their clip w."""
     for f in range(faces.shape[0]):
         k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-        d1x, d1y = proj[v, k1, 0] - proj[v, k0, 0], proj[v, k1, 1] - proj[v, k0, 1]
-        d2x, d2y = proj[v, k2, 0] - proj[v, k0, 0], proj[v, k2, 1] - proj[v, k0, 1]
+        d1x, d1y = proj[k1, 0] - proj[k0, 0], proj[k1, 1] - proj[k0, 1]
+        d2x, d2y = proj[k2, 0] - proj[k0, 0], proj[k2, 1] - proj[k0, 1]
         cross = d1x * d2y - d1y * d2x
         orient[f] = 1.0 if cross > 0 else (-1.0 if cross < 0 else 0.0)
-        front[f] = cw[v, k0] > 0 and cw[v, k1] > 0 and cw[v, k2] > 0
+        front[f] = cw[k0] > 0 and cw[k1] > 0 and cw[k2] > 0
 
 
 # pixels farther than this (in pixels, beyond one) from every silhouette edge are not
@@ -769,10 +783,10 @@ def _mark_row_span(mask, r, x_lo, x_hi, w):
 
 
 @njit(cache=True)
-def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
-    """Mark in mask (:func:`_pair_mask`, via :func:`_mark_row_span`) the pixels of (H, W)
-    images whose center is within (Chebyshev) distance 1 + MARK_MARGIN of a silhouette edge
-    of view v: an edge of a face in front of the eye
+def _mark_silhouettes(proj, faces, topology, orient, front, mask, w):
+    """Mark in mask (:func:`_pair_mask`, via :func:`_mark_row_span`) the pixels of an (H, W)
+    image whose center is within (Chebyshev) distance 1 + MARK_MARGIN of a silhouette edge
+    of its view (proj (V,2) its projected vertices): an edge of a face in front of the eye
     whose neighbor across it is missing, not in front, or winds the other way (orient, front
     of :func:`_face_orientation`) — the only edges where :func:`_view_pairs`' walk leaves the
     surface. A pair's segment crosses such an edge within one pixel of both its centers, so
@@ -789,8 +803,8 @@ def _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w):
             if nb >= 0 and front[nb] and orient[nb] == orient[f]:
                 continue
             ka, kb = faces[f, (i + 1) % 3], faces[f, (i + 2) % 3]
-            ax, ay = float(proj[v, ka, 0]), float(proj[v, ka, 1])
-            bx, by = float(proj[v, kb, 0]), float(proj[v, kb, 1])
+            ax, ay = float(proj[ka, 0]), float(proj[ka, 1])
+            bx, by = float(proj[kb, 0]), float(proj[kb, 1])
             if not (
                 math.isfinite(ax) and math.isfinite(ay) and math.isfinite(bx) and math.isfinite(by)
             ):
@@ -828,14 +842,17 @@ def _pair_mask(h, w):
 
 @njit(cache=True)
 def _pair_rows(
-    v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n, mask, r_lo, r_hi
-):
+    v, face_id, depth, depth_mask, proj, faces, topology, orient, front, max_walk, pairs, n, mask,
+    r_lo, r_hi,
+):  # fmt: skip
     """The pairs of :func:`_view_pairs` whose first pixel is in rows r_lo to r_hi − 1 (the
     rows' horizontal pairs, then their vertical ones, whose second pixel is in the row below),
     appended to pairs from row n, growing it when full; returns (pairs, new n). Their marks in
-    mask (:func:`_mark_silhouettes`) are cleared."""
+    mask (:func:`_mark_silhouettes`) are cleared. Image row r's depths are row
+    ``r & depth_mask`` of depth: −1 for the view's whole (H,W) depth image, 2^k − 1 for a ring
+    of 2^k rows that holds rows r_lo to r_hi."""
     h, w = face_id.shape
-    n_verts = proj.shape[1]
+    n_verts = proj.shape[0]
     dt = proj.dtype.type
     half = dt(0.5)
     words = mask.reshape(-1).view(np.uint64)
@@ -865,7 +882,7 @@ def _pair_rows(
                         ):
                             continue
                         p_a, p_b = r * w + c, r2 * w + c2
-                        if depth[r, c] <= depth[r2, c2]:
+                        if depth[r & depth_mask, c] <= depth[r2 & depth_mask, c2]:
                             p_in, p_out = p_a, p_b
                         else:
                             p_in, p_out = p_b, p_a
@@ -888,8 +905,8 @@ def _pair_rows(
                             leave = 0
                             for i in range(3):
                                 ka, kb = faces[cur, (i + 1) % 3], faces[cur, (i + 2) % 3]
-                                vax, vay = proj[v, ka, 0], proj[v, ka, 1]
-                                dx, dy = proj[v, kb, 0] - vax, proj[v, kb, 1] - vay
+                                vax, vay = proj[ka, 0], proj[ka, 1]
+                                dx, dy = proj[kb, 0] - vax, proj[kb, 1] - vay
                                 e0 = s * (dx * (ay - vay) - dy * (ax - vax))
                                 e1 = s * (dx * (by - vay) - dy * (bx - vax))
                                 t_x = e0 / (e0 - e1) if e1 < e0 else np.inf
@@ -910,8 +927,8 @@ def _pair_rows(
                         if face < 0:
                             continue
                         ka, kb = faces[face, (edge + 1) % 3], faces[face, (edge + 2) % 3]
-                        dx = proj[v, kb, 0] - proj[v, ka, 0]
-                        dy = proj[v, kb, 1] - proj[v, ka, 1]
+                        dx = proj[kb, 0] - proj[ka, 0]
+                        dy = proj[kb, 1] - proj[ka, 1]
                         if (abs(dy) >= abs(dx)) != (axis == 0):
                             continue
                         if n == pairs.shape[0]:
@@ -929,9 +946,10 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     """Append the blended silhouette pairs of view v to pairs (cap,4) int64 from row n, growing
     it when full; returns (pairs, new n). Rows: (p_in, p_out, a, b), flat pixel indices
     (v·H·W + r·W + c) of the nearer and the farther pixel and the rows (v·V + vertex) of the
-    silhouette edge's ends in proj (B,V,2) flattened.
+    silhouette edge's ends in the views' projected vertices (B,V,2) flattened.
 
-    face_id (H,W) (−1 empty), depth (H,W) (view depth, inf where empty) of the view. Same
+    face_id (H,W) (−1 empty), depth (H,W) (view depth, inf where empty) and proj (V,2) (the
+    projected vertices in pixels) of the view. Same
     rules as the PyTorch ``antialias``: pairs of horizontally or vertically adjacent pixels
     showing faces that are not alike neighbors, whose segment between the pixel centers
     leaves the surface of the nearer pixel's face (followed across shared edges of alike
@@ -942,9 +960,9 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     zero, its rows' indexes too. The pairs come in :func:`_pair_rows`' order for all rows at
     once.
     """
-    _mark_silhouettes(v, proj, faces, topology, orient, front, mask, face_id.shape[1])
+    _mark_silhouettes(proj, faces, topology, orient, front, mask, face_id.shape[1])
     return _pair_rows(
-        v, face_id, depth, proj, faces, topology, orient, front, max_walk, pairs, n, mask, 0,
+        v, face_id, depth, -1, proj, faces, topology, orient, front, max_walk, pairs, n, mask, 0,
         face_id.shape[0],
     )  # fmt: skip
 
@@ -964,23 +982,35 @@ def silhouette_pairs(face_id, depth, proj, cw, faces, topology, max_walk):
     n = 0
     mask = _pair_mask(face_id.shape[1], face_id.shape[2])
     for v in range(face_id.shape[0]):
-        _face_orientation(proj, cw, v, faces, orient, front)
+        _face_orientation(proj[v], cw[v], faces, orient, front)
         pairs, n = _view_pairs(
-            v, face_id[v], depth[v], proj, faces, topology, orient, front, max_walk, pairs, n, mask
-        )
+            v, face_id[v], depth[v], proj[v], faces, topology, orient, front, max_walk, pairs, n,
+            mask,
+        )  # fmt: skip
     return pairs[:n].copy()
 
 
 @njit(cache=True, inline="always")
-def _crossing(proj, pairs, k, w, hw):
-    """For pair k: t, its unclamped value, e_in, e_out and the segment/edge geometry."""
-    dt = proj.dtype.type
-    p_in, p_out, a, b = pairs[k, 0], pairs[k, 1], pairs[k, 2], pairs[k, 3]
+def _crossing(proj, pairs, k, w, hw, row0):
+    """For pair k: t, its unclamped value, e_in, e_out and the segment/edge geometry
+    (:func:`_crossing_at`), the edge's ends read from proj (N,2) at the pairs' vertex rows
+    less row0 (0 for the views' projected vertices (B·V,2) flattened)."""
+    a, b = pairs[k, 2] - row0, pairs[k, 3] - row0
+    return _crossing_at(pairs, k, w, hw, proj[a, 0], proj[a, 1], proj[b, 0], proj[b, 1])
+
+
+@njit(cache=True, inline="always")
+def _crossing_at(pairs, k, w, hw, vax, vay, vbx, vby):
+    """For pair k, whose silhouette edge runs from (vax, vay) to (vbx, vby) in pixels: where
+    it crosses the segment between the pair's pixel centers, t (clamped to [0, 1]), its
+    unclamped value, the edge functions e_in and e_out at the two centers and the geometry
+    that :func:`_crossing_grad` takes."""
+    dt = type(vax)
+    p_in, p_out = pairs[k, 0], pairs[k, 1]
     rem_in, rem_out = p_in % hw, p_out % hw
     cix, ciy = dt(rem_in % w) + dt(0.5), dt(rem_in // w) + dt(0.5)
     cox, coy = dt(rem_out % w) + dt(0.5), dt(rem_out // w) + dt(0.5)
-    vax, vay = proj[a, 0], proj[a, 1]
-    dx, dy = proj[b, 0] - vax, proj[b, 1] - vay
+    dx, dy = vbx - vax, vby - vay
     e_i = dx * (ciy - vay) - dy * (cix - vax)
     e_o = dx * (coy - vay) - dy * (cox - vax)
     raw = e_i / (e_i - e_o)
@@ -1011,7 +1041,7 @@ def antialias_apply(color, proj, pairs, resolution, out):
     w, hw = resolution[1], resolution[0] * resolution[1]
     half = proj.dtype.type(0.5)
     for k in range(pairs.shape[0]):
-        t = _crossing(proj, pairs, k, w, hw)[0]
+        t = _crossing(proj, pairs, k, w, hw, 0)[0]
         p_in, p_out = pairs[k, 0], pairs[k, 1]
         if t > half:
             for ch in range(color.shape[1]):
@@ -1029,7 +1059,7 @@ def antialias_backward(color, proj, pairs, resolution, grad_out, grad_color, gra
     dt = proj.dtype.type
     half, zero, one = dt(0.5), dt(0.0), dt(1.0)
     for k in range(pairs.shape[0]):
-        t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing(proj, pairs, k, w, hw)
+        t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing(proj, pairs, k, w, hw, 0)
         p_in, p_out = pairs[k, 0], pairs[k, 1]
         g_t = zero
         if t > half:
@@ -1753,19 +1783,21 @@ def _texture_views(texels, levels):
 
 
 @njit(cache=True, inline="always")
-def _project(hv, v_lo, v_hi):
-    """(proj (B,V,2), cw (B,V)): vertices in pixels (X/w, Y/w; X, Y where w ≤ 0) and clip w,
-    filled for views v_lo to v_hi − 1 only (a kernel's range; the other views' rows are
-    left unset: each thread projects its own views)."""
-    n_views, n_verts = hv.shape[0], hv.shape[1]
-    proj = np.empty((n_views, n_verts, 2), hv.dtype)
-    cw = np.empty((n_views, n_verts), hv.dtype)
-    for v in range(v_lo, v_hi):
-        for i in range(n_verts):
-            w = hv[v, i, 2]
-            d = w if w > 0 else hv.dtype.type(1.0)
-            proj[v, i, 0], proj[v, i, 1], cw[v, i] = hv[v, i, 0] / d, hv[v, i, 1] / d, w
-    return proj, cw
+def _pixel(hv, i):
+    """Row i of homogeneous pixel coordinates hv (N,3) in pixels: (X/w, Y/w), or (X, Y)
+    where w ≤ 0."""
+    w = hv[i, 2]
+    d = w if w > 0 else hv.dtype.type(1.0)
+    return hv[i, 0] / d, hv[i, 1] / d
+
+
+@njit(cache=True, inline="always")
+def _project_view(hv, v, proj, cw):
+    """Fill proj (V,2) with view v's vertices of hv (B,V,3) in pixels (:func:`_pixel`) and
+    cw (V,) with their clip w."""
+    for i in range(hv.shape[1]):
+        proj[i, 0], proj[i, 1] = _pixel(hv[v], i)
+        cw[i] = hv[v, i, 2]
 
 
 @njit(cache=True, inline="always")
@@ -1906,9 +1938,10 @@ def _shade_band(
     face_id, depth, rgb, alpha,
 ):  # fmt: skip
     """Shade the band of rows from row_lo of view v from its z-buffer fid (ROWS_PER_BAND,
-    ≥ W) into face_id (B,H,W), depth (H,W) (view depth, inf where empty), rgb (B·H·W,3) and
-    alpha (B·H·W,) (tables as :func:`_render_forward`; tn, tc, tp, t_view their rows of view
-    v; the light (lx, ly, lz) and eye (ex, ey, ez) of view v).
+    ≥ W) into face_id (B,H,W), depth (:data:`DEPTH_RING_ROWS`, W) (view depth, inf where
+    empty; row r at r & DEPTH_RING_MASK), rgb (B·H·W,3) and alpha (B·H·W,) (tables as
+    :func:`_render_forward`; tn, tc, tp, t_view their rows of view v; the light (lx, ly, lz)
+    and eye (ex, ey, ez) of view v).
 
     Its own kernel so that it may fuse multiply-adds (fastmath "contract") while the z-buffer
     keeps the PyTorch path's rounding: it calls only inlined helpers (see the note above
@@ -1927,6 +1960,7 @@ def _shade_band(
     starts = np.empty(w + 1, np.int64)  # a row's stretches (:func:`_row_stretches`)
     band = fid.reshape((1,) + fid.shape)
     for r in range(row_lo, min(row_lo + ROWS_PER_BAND, h)):
+        dr = np.uint64(r & DEPTH_RING_MASK)
         for i in range(_row_stretches(band, 0, r - row_lo, w, starts)):
             c, end = starts[i], starts[i + 1]
             f = fid[r - row_lo, c]
@@ -1937,7 +1971,7 @@ def _shade_band(
                 for cc in range(lo, hi):
                     face_id[vv, rr, cc] = -1
                 for cc in range(lo, hi):
-                    depth[rr, cc] = far
+                    depth[dr, cc] = far
                 for cc in range(lo, hi):
                     alpha[row_px + cc] = 0.0
                 if const_bg:
@@ -1974,7 +2008,7 @@ def _shade_band(
                         t, d0, d1, d2, q0, q1, q2, pn, pp, ex, ey, ez
                     )
                     face_id[v, r, cc] = f
-                    depth[r, cc] = b0 * wa + b1 * wb + b2 * wk
+                    depth[dr, cc] = b0 * wa + b1 * wb + b2 * wk
                     tu, tw, udc, vdc, udr, vdr = _uv_step(uvp, t, inv, sum_q, sum_r)
                     lo, hi, frac = _mip_choice(n_levels, tex_w, tex_h, udc, vdc, udr, vdr)
                     # the levels' records read here, not in a helper (see the note above
@@ -2019,18 +2053,19 @@ def _shade_band(
                 for j in range(min(SHADE_LANES, end - start)):
                     cc = start + j
                     p = (v * h + r) * w + cc
-                    face_id[v, r, cc], depth[r, cc] = f, buf[0, j]
+                    face_id[v, r, cc], depth[dr, cc] = f, buf[0, j]
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = buf[1, j], buf[2, j], buf[3, j], 1.0
 
 
 @njit(cache=True, inline="always")
-def _blend_pairs(flat_proj, pairs, pair_colors, lo, hi, w, h, rgb, alpha):
-    """Blend the silhouette pairs lo to hi − 1 into rgb (B·H·W,3) and alpha (B·H·W,) from their
-    unblended colors pair_colors (M,2,4): the far pixel gains (t − ½) of the near color, else
-    the near one (½ − t) of the far color (as :func:`antialias_apply`)."""
-    half = flat_proj.dtype.type(0.5)
+def _blend_pairs(proj, row0, pairs, pair_colors, lo, hi, w, h, rgb, alpha):
+    """Blend the silhouette pairs lo to hi − 1 of one view into rgb (B·H·W,3) and alpha
+    (B·H·W,) from their unblended colors pair_colors (M,2,4): the far pixel gains (t − ½) of
+    the near color, else the near one (½ − t) of the far color (as :func:`antialias_apply`).
+    proj (V,2): the view's projected vertices, whose rows are the pairs' vertex rows less row0."""
+    half = proj.dtype.type(0.5)
     for m in range(lo, hi):
-        t = _crossing(flat_proj, pairs, m, w, h * w)[0]
+        t = _crossing(proj, pairs, m, w, h * w, row0)[0]
         if t > half:
             q, gain, src, dst = pairs[m, 1], t - half, 0, 1
         else:
@@ -2048,9 +2083,10 @@ def _render_forward(
 ):  # fmt: skip
     """Render views v_lo to v_hi − 1 of B into rgb (B·H·W, 3) and alpha (B·H·W,)
     (antialiased) and face_id (B,H,W) int32 (−1 empty); returns their blended silhouette
-    pairs (M,4) int64 (rows as :func:`.cpu_kernels._view_pairs`, view after view) and the
-    unblended colors of their near and far pixels (M,2,4). It writes only those views'
-    images and runs without the GIL, so threads may render disjoint view ranges at once.
+    pairs (≥M,4) int64 (rows as :func:`.cpu_kernels._view_pairs`, view after view), the
+    unblended colors of their near and far pixels (≥M,2,4) and M: the arrays' first M rows
+    (the rest is unused capacity, not copied away). It writes only those views' images and
+    runs without the GIL, so threads may render disjoint view ranges at once.
 
     hv (B,V,3) homogeneous pixel coordinates; faces, topology (F,3) int64; resolution (2,)
     int64 (H, W); consts (5,) near, far, 1/far, 1/near, cull; normals, points (B|1,V,3); colors
@@ -2065,16 +2101,21 @@ def _render_forward(
     dt = hv.dtype.type
     mode, gray, ambient = int(shade[0]), dt(shade[1]), dt(shade[2])
     n_bands = (h + ROWS_PER_BAND - 1) // ROWS_PER_BAND
-    coef, span, boxes, valid, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
-    depth = np.empty((h, w), hv.dtype)  # the current view's depth, for the pairs' near side
-    proj, cw = _project(hv, v_lo, v_hi)
-    flat_proj = proj.reshape((-1, 2))
+    n_verts = hv.shape[1]
+    coef, span, boxes, valid, members, xcol, best, fid = _zbuffer_workspace(hv, n_faces, w)
+    # the depth of the rows whose pairs are still to be found, for the pairs' near side: the
+    # band shaded last and the one before (row r at r & DEPTH_RING_MASK)
+    depth = np.empty((DEPTH_RING_ROWS, w), hv.dtype)
+    proj, cw = np.empty((n_verts, 2), hv.dtype), np.empty(n_verts, hv.dtype)  # of view v
     orient = np.zeros(n_faces, hv.dtype)
     front = np.zeros(n_faces, np.bool_)
-    pairs = np.empty((1024, 4), np.int64)
+    # room for a convex outline's pairs (two per row and column) without growing: the pages
+    # of unused rows are never touched
+    capacity = (v_hi - v_lo) * 2 * (h + w) + 1024
+    pairs = np.empty((capacity, 4), np.int64)
     n_pairs = 0
     mask = _pair_mask(h, w)
-    pair_colors = np.empty((1024, 2, 4), rgb.dtype)
+    pair_colors = np.empty((capacity, 2, 4), rgb.dtype)
     n_tex_views = _texture_views(texels, levels)
     for v in range(v_lo, v_hi):
         tn, tc = min(v, normals.shape[0] - 1), min(v, colors.shape[0] - 1)
@@ -2082,10 +2123,13 @@ def _render_forward(
         t_view = min(v, n_tex_views - 1)
         lx, ly, lz = light[tl, 0], light[tl, 1], light[tl, 2]
         ex, ey, ez = eye[v, 0], eye[v, 1], eye[v, 2]
-        offsets, members = _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid)
+        offsets, members = _setup_view(
+            hv, faces, v, resolution, consts, coef, span, boxes, valid, members
+        )
         if antialias:
-            _face_orientation(proj, cw, v, faces, orient, front)
-            _mark_silhouettes(v, proj, faces, topology, orient, front, mask, w)
+            _project_view(hv, v, proj, cw)
+            _face_orientation(proj, cw, faces, orient, front)
+            _mark_silhouettes(proj, faces, topology, orient, front, mask, w)
         # the pairs of a band's rows are found once the band below is shaded, while its rows
         # are still in the cache; their unblended colors are taken at once, and they are
         # blended one band later, when no pair still to be found reads their pixels
@@ -2103,8 +2147,8 @@ def _render_forward(
                 continue
             start = n_pairs
             pairs, n_pairs = _pair_rows(
-                v, face_id[v], depth, proj, faces, topology, orient, front, max_walk, pairs,
-                n_pairs, mask, row_lo - ROWS_PER_BAND, min(row_lo, h),
+                v, face_id[v], depth, DEPTH_RING_MASK, proj, faces, topology, orient, front,
+                max_walk, pairs, n_pairs, mask, row_lo - ROWS_PER_BAND, min(row_lo, h),
             )  # fmt: skip
             if pair_colors.shape[0] < pairs.shape[0]:
                 grown = np.empty((pairs.shape[0], 2, 4), rgb.dtype)
@@ -2115,11 +2159,11 @@ def _render_forward(
                     q = pairs[m, side]
                     pair_colors[m, side, 0], pair_colors[m, side, 1] = rgb[q, 0], rgb[q, 1]
                     pair_colors[m, side, 2], pair_colors[m, side, 3] = rgb[q, 2], alpha[q]
-            _blend_pairs(flat_proj, pairs, pair_colors, to_blend, start, w, h, rgb, alpha)
+            _blend_pairs(proj, v * n_verts, pairs, pair_colors, to_blend, start, w, h, rgb, alpha)
             to_blend = start
         if antialias:
-            _blend_pairs(flat_proj, pairs, pair_colors, to_blend, n_pairs, w, h, rgb, alpha)
-    return pairs[:n_pairs].copy(), pair_colors[:n_pairs].copy()
+            _blend_pairs(proj, v * n_verts, pairs, pair_colors, to_blend, n_pairs, w, h, rgb, alpha)
+    return pairs, pair_colors, n_pairs
 
 
 @njit(cache=True, inline="always")
@@ -2414,8 +2458,7 @@ def _render_backward(
     textured = uv_faces.shape[0] > 0 and not has_colors  # the albedo: colors, texture, gray
     n_tex_views = _texture_views(texels, levels)
     n_levels, tex_w, tex_h = levels.shape[0], tex_size[0], tex_size[1]
-    proj, _ = _project(hv, v_lo, v_hi)
-    flat_proj = proj.reshape((-1, 2))
+    flat_hv = hv.reshape((-1, 3))  # rows v·V + vertex, as the pairs' edge ends
     # silhouettes first: the blend's gradient w.r.t. the edge ends, and w.r.t. the
     # unblended colors of the near and the far pixel of each pair, merged below view by view
     n_pairs = pairs.shape[0]
@@ -2425,8 +2468,10 @@ def _render_backward(
         ahead = min(m + PREFETCH_AHEAD, n_pairs - 1)  # (their gradients are gathers too)
         _prefetch(grad_rgb, pairs[ahead, 0])
         _prefetch(grad_rgb, pairs[ahead, 1])
-        t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing(
-            flat_proj, pairs, m, w, hw
+        ax, ay = _pixel(flat_hv, pairs[m, 2])
+        bx, by = _pixel(flat_hv, pairs[m, 3])
+        t, raw, e_i, e_o, cix, ciy, cox, coy, vax, vay, dx, dy = _crossing_at(
+            pairs, m, w, hw, ax, ay, bx, by
         )
         corr_pixel[2 * m], corr_pixel[2 * m + 1] = pairs[m, 0], pairs[m, 1]
         if t > half:  # the far pixel q gained (t − ½)·(near − far)
@@ -2761,8 +2806,13 @@ class RenderPass(torch.autograd.Function):
         )  # fmt: skip
         ranges = view_ranges(b, threads)
         parts = _run_ranges(_render_forward, ranges, lambda _: args)
-        pairs = np.concatenate([part[0] for part in parts])
-        pair_colors = np.concatenate([part[1] for part in parts])
+        # each range's pairs are the first rows of its arrays (the rest is unused capacity)
+        used = [(part[0][: part[2]], part[1][: part[2]]) for part in parts]
+        if len(used) == 1:
+            pairs, pair_colors = used[0]
+        else:
+            pairs = np.concatenate([p for p, _ in used])
+            pair_colors = np.concatenate([c for _, c in used])
         ctx.save_for_backward(
             *tables,
             index[0],
