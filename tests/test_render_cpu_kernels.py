@@ -282,6 +282,43 @@ def test_compiled_vertex_normals_equal_the_torch_reference_with_gradients():
     assert torch.equal(results[1][0][:, -1], torch.zeros(2, 3, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("per_view", [False, True])
+def test_compiled_pixel_coordinates_equal_the_clip_space_path_with_gradients(per_view):
+    """hv straight from the vertices and the cameras' (B,4,3) pixel transform against
+    homogeneous_pixels of the clip-space positions, with the gradients w.r.t. the vertices
+    (one mesh for all views, or one per view) and the cameras (pose, focal, principal)."""
+    import dataclasses
+
+    from textmesh4d.render import cpu_kernels
+    from textmesh4d.render.rasterizer import homogeneous_pixels, pixel_transform
+
+    v, _ = icosphere(2, 0.7)
+    g = torch.Generator().manual_seed(4)
+    cams = Cameras.orbit(
+        torch.tensor([-10.0, 30.0, 70.0]), torch.tensor([5.0, 140.0, 260.0]), 2.3, 50.0, (30, 41)
+    ).to(dtype=torch.float64)
+    verts = v.double() + 0.05 * torch.randn(v.shape, dtype=torch.float64, generator=g)
+    if per_view:
+        verts = verts + 0.05 * torch.randn(3, *v.shape, dtype=torch.float64, generator=g)
+    weights = torch.randn(3, v.shape[0], 3, dtype=torch.float64, generator=g)
+    results = []
+    for name in ("clip", "compiled"):
+        x = verts.clone().requires_grad_(True)
+        fields = {
+            k: getattr(cams, k).clone().requires_grad_(True) for k in ("c2w", "focal", "principal")
+        }
+        c = dataclasses.replace(cams, **fields)
+        if name == "clip":
+            hv = homogeneous_pixels(c.transform_points(x.expand(3, -1, -1)), c.resolution)
+        else:
+            hv = cpu_kernels.PixelCoordinates.apply(x if per_view else x[None], pixel_transform(c))
+        (hv * weights).sum().backward()
+        results.append((hv.detach(), x.grad, *(t.grad for t in fields.values())))
+    for ref, got in zip(*results, strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-9)
+    assert all(t.abs().sum() > 0 for t in results[1][1:])  # every input gets a gradient
+
+
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 def test_backface_culling_keeps_closed_meshes_and_drops_faces_seen_from_behind(backend):
     from textmesh4d.render import render

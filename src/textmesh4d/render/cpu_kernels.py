@@ -15,6 +15,7 @@ for float32/float64 CPU tensors; the PyTorch code in :mod:`.rasterizer` is the r
 - :class:`Composite` — fragments over the background with an alpha channel.
 - :class:`GeometryImage` — the dense normal and depth images of the fragments.
 - :class:`VertexNormals` — area-weighted unit vertex normals, with a compiled backward.
+- :class:`PixelCoordinates` — the vertices' homogeneous pixel coordinates in every view.
 - :class:`RenderPass` — the facade's whole render for vertex colors, a texture or a constant
   albedo: rasterization, shading, compositing and antialiasing in one forward kernel, view
   by view and band by band, and one backward kernel, each on a range of views (threads
@@ -1730,6 +1731,81 @@ class VertexNormals(torch.autograd.Function):
             v.numpy(), f.numpy(), acc.numpy(), normals.numpy(), g.numpy(), grad.numpy()
         )
         return grad, None
+
+
+@njit(cache=True)
+def _pixel_coordinates_forward(vertices, matrix, hv):
+    """hv (B,V,3) = [x, y, z, 1]·matrix[b] for each vertex (x, y, z) of view b's mesh:
+    vertices (B|1,V,3) (one mesh for all views, or one per view), matrix (B,4,3)."""
+    last = vertices.shape[0] - 1
+    for b in range(hv.shape[0]):
+        t = min(b, last)
+        m00, m01, m02 = matrix[b, 0, 0], matrix[b, 0, 1], matrix[b, 0, 2]
+        m10, m11, m12 = matrix[b, 1, 0], matrix[b, 1, 1], matrix[b, 1, 2]
+        m20, m21, m22 = matrix[b, 2, 0], matrix[b, 2, 1], matrix[b, 2, 2]
+        m30, m31, m32 = matrix[b, 3, 0], matrix[b, 3, 1], matrix[b, 3, 2]
+        for i in range(hv.shape[1]):
+            x, y, z = vertices[t, i, 0], vertices[t, i, 1], vertices[t, i, 2]
+            hv[b, i, 0] = x * m00 + y * m10 + z * m20 + m30
+            hv[b, i, 1] = x * m01 + y * m11 + z * m21 + m31
+            hv[b, i, 2] = x * m02 + y * m12 + z * m22 + m32
+
+
+@njit(cache=True)
+def _pixel_coordinates_backward(vertices, matrix, grad_hv, grad_vertices, grad_matrix):
+    """Accumulate the gradients of :func:`_pixel_coordinates_forward` for grad_hv (B,V,3)
+    into grad_vertices (like vertices: summed over the views when one mesh serves all) and,
+    unless it has no rows, grad_matrix (B,4,3)."""
+    last = vertices.shape[0] - 1
+    want_matrix = grad_matrix.shape[0] > 0
+    for b in range(grad_hv.shape[0]):
+        t = min(b, last)
+        m00, m01, m02 = matrix[b, 0, 0], matrix[b, 0, 1], matrix[b, 0, 2]
+        m10, m11, m12 = matrix[b, 1, 0], matrix[b, 1, 1], matrix[b, 1, 2]
+        m20, m21, m22 = matrix[b, 2, 0], matrix[b, 2, 1], matrix[b, 2, 2]
+        for i in range(grad_hv.shape[1]):
+            g0, g1, g2 = grad_hv[b, i, 0], grad_hv[b, i, 1], grad_hv[b, i, 2]
+            grad_vertices[t, i, 0] += g0 * m00 + g1 * m01 + g2 * m02
+            grad_vertices[t, i, 1] += g0 * m10 + g1 * m11 + g2 * m12
+            grad_vertices[t, i, 2] += g0 * m20 + g1 * m21 + g2 * m22
+        if want_matrix:
+            for i in range(grad_hv.shape[1]):
+                x, y, z = vertices[t, i, 0], vertices[t, i, 1], vertices[t, i, 2]
+                for j in range(3):
+                    g = grad_hv[b, i, j]
+                    grad_matrix[b, 0, j] += x * g
+                    grad_matrix[b, 1, j] += y * g
+                    grad_matrix[b, 2, j] += z * g
+                    grad_matrix[b, 3, j] += g
+
+
+class PixelCoordinates(torch.autograd.Function):
+    """Homogeneous pixel coordinates of the vertices in one pass (CPU):
+    ``PixelCoordinates.apply(vertices (B|1,V,3), matrix (B,4,3))`` → (B,V,3), view b's row
+    ``[x, y, z, 1]·matrix[b]`` (matrix: ``rasterizer.pixel_transform`` of the cameras).
+    Differentiable w.r.t. both; a mesh shared by the views gets its gradient summed over
+    them without a (B,V,3) intermediate."""
+
+    @staticmethod
+    def forward(ctx, vertices: Tensor, matrix: Tensor):
+        v = vertices.detach().contiguous()
+        m = matrix.detach().contiguous()
+        hv = v.new_empty((m.shape[0], v.shape[1], 3))
+        _pixel_coordinates_forward(v.numpy(), m.numpy(), hv.numpy())
+        ctx.save_for_backward(v, m)
+        return hv
+
+    @staticmethod
+    def backward(ctx, grad_hv: Tensor):
+        v, m = ctx.saved_tensors
+        need_vertices, need_matrix = ctx.needs_input_grad
+        grad_v = torch.zeros_like(v)
+        grad_m = torch.zeros_like(m) if need_matrix else m.new_empty((0, 4, 3))
+        _pixel_coordinates_backward(
+            v.numpy(), m.numpy(), grad_hv.contiguous().to(v.dtype).numpy(), grad_v.numpy(),
+            grad_m.numpy(),
+        )  # fmt: skip
+        return (grad_v if need_vertices else None), (grad_m if need_matrix else None)
 
 
 # The one-pass render of the facade (RenderPass). It lives in this file with the helpers it

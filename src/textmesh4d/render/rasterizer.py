@@ -42,7 +42,7 @@ import importlib
 import math
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -50,6 +50,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from textmesh4d.errors import RenderError
+
+if TYPE_CHECKING:
+    from textmesh4d.render.camera import Cameras
 
 _LOW32 = 0xFFFFFFFF
 
@@ -121,17 +124,29 @@ class Fragments:
         return self.scatter(self.view_depth[:, None])
 
 
-def homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
-    """(B,V,3) homogeneous pixel coordinates (X, Y, w): X/w is the column, Y/w the row."""
+def _clip_to_pixels(resolution: tuple[int, int], like: Tensor) -> Tensor:
+    """(4,3) M with [x, y, z, w]·M = (X, Y, w): X = (x + w)·W/2, Y = (w − y)·H/2."""
     h, w = resolution
-    # one (4,3) product: X = (x + w_c)·W/2, Y = (w_c − y)·H/2, w = w_c. Selecting and stacking
-    # the channels instead costs twice as much with its backward (a zero-filled (B,V,4)
-    # gradient per select)
-    m = pos.new_zeros((4, 3))
+    m = like.new_zeros((4, 3))
     m[0, 0], m[3, 0] = w / 2.0, w / 2.0
     m[1, 1], m[3, 1] = -h / 2.0, h / 2.0
     m[3, 2] = 1.0
-    return pos @ m
+    return m
+
+
+def homogeneous_pixels(pos: Tensor, resolution: tuple[int, int]) -> Tensor:
+    """(B,V,3) homogeneous pixel coordinates (X, Y, w): X/w is the column, Y/w the row."""
+    # one (4,3) product. Selecting and stacking the channels instead costs twice as much with
+    # its backward (a zero-filled (B,V,4) gradient per select)
+    return pos @ _clip_to_pixels(resolution, pos)
+
+
+def pixel_transform(cameras: Cameras) -> Tensor:
+    """(B,4,3) world → homogeneous pixel coordinates: ``[x, y, z, 1]·M[b]`` is
+    :func:`homogeneous_pixels` of the point's clip-space position in view b (the same up to
+    rounding; differentiable w.r.t. the cameras)."""
+    clip = cameras.full_projection().transpose(1, 2)
+    return clip @ _clip_to_pixels(cameras.resolution, clip)
 
 
 def _edge_values(hv: Tensor, pc: Tensor, pr: Tensor) -> Tensor:

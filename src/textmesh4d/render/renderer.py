@@ -172,9 +172,10 @@ def render(
     cams = cameras.to(device=verts.device, dtype=verts.dtype)
     h, w = cams.resolution
 
-    pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
     # nvdiffrast draws both windings: culling takes our own path
-    use_nvdiffrast = backend == "auto" and not cull_backfaces and nvdiffrast_backend.available(pos)
+    use_nvdiffrast = (
+        backend == "auto" and not cull_backfaces and nvdiffrast_backend.available(verts)
+    )
     kernels = None if use_nvdiffrast else raster.cpu_kernels_for(verts, backend)
     colors = None
     if texture is None and vertex_colors is not None:
@@ -204,18 +205,19 @@ def render(
     if kernels is not None and (textured is None or not textured[1].requires_grad):
         raster.check_face_indices(faces, verts.shape[1])
         rgb, alpha, geometry = _render_compiled(
-            kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
+            kernels, verts, faces, cams, colors, to_light, bg, shading, ambient, antialias,
             cull_backfaces, textured, buffers, threads,
         )  # fmt: skip
     else:
+        pos = cams.transform_points(verts.expand(batch, -1, -1))  # (B,V,4)
         rgb, alpha, geometry = _render_fragments(
             kernels, verts, faces, cams, pos, colors, to_light, bg, shading, ambient, antialias,
             cull_backfaces, textured, use_nvdiffrast, backend,
         )  # fmt: skip
-    if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
-        # nothing visible: keep the images on the graph so backward() gives zero gradients
-        zero = 0.0 * pos.sum()
-        rgb, alpha = rgb + zero, alpha + zero
+        if torch.is_grad_enabled() and pos.requires_grad and not rgb.requires_grad:
+            # nothing visible: keep the images on the graph so backward() gives zero gradients
+            zero = 0.0 * pos.sum()
+            rgb, alpha = rgb + zero, alpha + zero
     return RenderOutput(rgb, alpha, geometry)
 
 
@@ -229,7 +231,6 @@ def _render_compiled(
     verts,
     faces,
     cams,
-    pos,
     colors,
     to_light,
     bg,
@@ -245,7 +246,8 @@ def _render_compiled(
     (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
     batch, (h, w) = len(cams), cams.resolution
     n_verts = verts.shape[1]
-    hv = raster.homogeneous_pixels(pos, (h, w))  # (B,V,3), autograd on
+    # straight from the vertices (no clip-space (B,V,4) in between), autograd on
+    hv = kernels.PixelCoordinates.apply(verts, raster.pixel_transform(cams))  # (B,V,3)
     normals = kernels.VertexNormals.apply(verts, faces)
     topology = raster.face_topology(faces, kernels) if antialias else torch.full_like(faces, -1)
     if textured is None:
