@@ -137,105 +137,143 @@ plane), or from behind in front of the eye."""
 TILE = 16
 """Columns per tile of the z-buffer's occlusion bound for faces seen from behind."""
 
+SETUP_CHUNK = 256
+"""Faces the set-up gathers and then sets up at once (:func:`_setup_faces`)."""
+SETUP_ROWS = 27
+"""Values per face in the set-up's work array: 9 corner coordinates, 13 coef, 4 box, valid."""
+
 PREFETCH_AHEAD = 4
 """Entries (runs, silhouette pairs) ahead whose image gradient the render's backward
 prefetches."""
 
 
+@njit(cache=True, error_model="numpy")
+def _setup_faces(hv, faces, v, resolution, consts, coef, boxes, valid, work):
+    """Rows f of coef (F,13), boxes (F,4) and valid (F,) of :func:`_setup_view` for every face
+    of view v; the rows of faces that are not valid are left with unused values.
+
+    :data:`SETUP_CHUNK` faces at a time, in work (:data:`SETUP_ROWS`·SETUP_CHUNK,) of hv's
+    dtype, a row of SETUP_CHUNK per value: their corners' coordinates are gathered into rows
+    0–8 (x, y, w of each corner), then set up in a loop without branches (each test a
+    select, each division IEEE) that the compiler turns into vector instructions across
+    faces, into rows 9–21 (coef), 22–25 (the box, exact small integers) and 26 (valid); then
+    copied into the faces' rows. One array at constant row offsets: the compiler sees that
+    the rows do not overlap (separate arrays would need more run-time overlap checks than
+    it makes, and the loop would stay scalar). Each face's operations are those of a face
+    at a time, in the same order: the same values bit for bit.
+    """
+    h, w = resolution[0], resolution[1]
+    dt = hv.dtype.type
+    near, far, cull = consts[0], consts[1], consts[4] != 0
+    half_w, half_h = dt(w / 2.0), dt(h / 2.0)
+    half, limit, zero, one = dt(0.5), dt(max(w, h) + 1), dt(0.0), dt(1.0)
+    # the margin exceeds the rounding error of evaluating D_i in hv's dtype, in pixels
+    eps = 8.0 * np.finfo(hv.dtype).eps
+    x_max, y_max = dt(w / 2.0 + 1.0), dt(h / 2.0 + 1.0)
+    m_spread, m_edge, m_near = dt(64.0 * eps), dt(1e-3), dt(1e-6)
+    n_faces = faces.shape[0]
+    S = SETUP_CHUNK  # a row of work
+    for first in range(0, n_faces, S):
+        n = min(S, n_faces - first)
+        for j in range(n):
+            for c in range(3):
+                k = faces[first + j, c]
+                work[c * S + j], work[(3 + c) * S + j] = hv[v, k, 0], hv[v, k, 1]
+                work[(6 + c) * S + j] = hv[v, k, 2]
+        for j in range(np.uint64(n)):  # n ≤ S: the rows stay apart
+            x0, x1, x2 = work[j], work[S + j], work[2 * S + j]
+            y0, y1, y2 = work[3 * S + j], work[4 * S + j], work[5 * S + j]
+            w0, w1, w2 = work[6 * S + j], work[7 * S + j], work[8 * S + j]
+            w_min = min(min(w0, w1), w2)
+            w_max = max(max(w0, w1), w2)
+            # else the face straddles the eye plane: the whole screen, clipped per pixel
+            ahead = w_min > 0
+            px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
+            py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
+            lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
+            lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
+            nan_x = math.isnan(px0) | math.isnan(px1) | math.isnan(px2)
+            nan_y = math.isnan(py0) | math.isnan(py1) | math.isnan(py2)
+            lo_x = lo_x if ahead and not nan_x else zero
+            hi_x = hi_x if ahead and not nan_x else limit
+            lo_y = lo_y if ahead and not nan_y else zero
+            hi_y = hi_y if ahead and not nan_y else limit
+            lo_x, hi_x = min(max(lo_x, -one), limit), min(max(hi_x, -one), limit)
+            lo_y, hi_y = min(max(lo_y, -one), limit), min(max(hi_y, -one), limit)
+            # pixel (r, c) has its center at (c + ½, r + ½)
+            c0 = max(_ceil(lo_x - half), 0)
+            r0 = max(_ceil(lo_y - half), 0)
+            c1 = min(_floor(hi_x - half), w - 1)
+            r1 = min(_floor(hi_y - half), h - 1)
+            cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
+            cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
+            e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
+            e3, e4, e5 = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
+            e6, e7, e8 = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
+            det = cx0 * e0 + cy0 * e1 + w0 * e2
+            # e − e is 0 for finite e and NaN for ±inf and NaN: one test for all nine
+            zero_e = (e0 - e0) + (e1 - e1) + (e2 - e2) + (e3 - e3) + (e4 - e4) + (e5 - e5)
+            finite = zero_e + (e6 - e6) + (e7 - e7) + (e8 - e8) == 0
+            behind = ahead and det > 0  # seen from behind (clockwise in the image)
+            draws = (w_max >= near) & (w_min <= far) & (c1 >= c0) & (r1 >= r0)
+            draws = draws & (det != 0) & finite & (not (cull and behind))
+            s = -one if det < 0 else one  # orients the edges: exact, as a negation
+            e0, e1, e2, e3, e4, e5 = s * e0, s * e1, s * e2, s * e3, s * e4, s * e5
+            e6, e7, e8 = s * e6, s * e7, s * e8
+            adet = abs(det)
+            pxd, pyd, pzd = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet, (e2 + e5 + e8) / adet
+            # seen from behind: 1/w is affine over the face, at most its nearest corner's; the
+            # margin covers the plane's rounding at any pixel of the image, centers just off
+            # an edge and the float32 rounding of the z-buffer's keys (2^-23 relative)
+            apx, apy, apz = abs(pxd), abs(pyd), abs(pzd)
+            spread = apx * x_max + apy * y_max + apz
+            nearest = one / w_min
+            margin = m_spread * spread + m_edge * (apx + apy) + m_near * nearest
+            o = 9 * S + j  # coef's 13 values, the box's 4 and valid, a row apart
+            work[o], work[o + S], work[o + 2 * S], work[o + 3 * S] = e0, e1, e2, e3
+            work[o + 4 * S], work[o + 5 * S], work[o + 6 * S], work[o + 7 * S] = e4, e5, e6, e7
+            work[o + 8 * S], work[o + 9 * S], work[o + 10 * S] = e8, pxd, pyd
+            work[o + 11 * S], work[o + 12 * S] = pzd, nearest + margin
+            work[o + 13 * S], work[o + 14 * S], work[o + 15 * S] = c0, r0, c1
+            work[o + 16 * S] = r1
+            work[o + 17 * S] = zero if not draws else dt(BACK if behind else FRONT)
+        for j in range(n):
+            f = first + j
+            for i in range(13):
+                coef[f, i] = work[(9 + i) * S + j]
+            for i in range(4):
+                boxes[f, i] = int(work[(22 + i) * S + j])
+            valid[f] = int(work[26 * S + j])
+
+
 @njit(cache=True)
 def _setup_view(hv, faces, v, resolution, consts, coef, span, boxes, valid, members):
     """Set up every face f of view v as row f of coef (F,13), span (F,12) float64, boxes (F,4)
-    and valid (F,), and bin the valid faces into bands: the CSR (offsets, members) of
-    :func:`_bin_bands` (which takes the members work array and may return a larger one). A
-    face is not valid when it draws nothing: outside [near, far], degenerate, non-finite,
-    culled or no pixel center in its box.
+    and valid (F,) (:func:`_setup_faces`), and bin the valid faces into bands: the CSR
+    (offsets, members) of :func:`_bin_bands` (which takes the members work array and may
+    return a larger one). A face is not valid when it draws nothing: outside [near, far],
+    degenerate, non-finite, culled or no pixel center in its box.
 
     coef: the oriented edge coefficients ``E_i = h_j × h_k`` (coefficient of x, of y,
     constant; edge i opposite corner i; image-centered pixel coordinates), the
     inverse-depth plane ``ΣE_i/|det|`` and, for a face seen from behind, a bound above the
     inverse depth of every pixel it covers (its nearest corner's, with a margin for
     rounding). valid: 0, :data:`FRONT` or :data:`BACK` (seen from behind, in front of the
-    eye: drawn after the others, see :func:`_raster_band`). span, set only for boxes at least 2·LANES columns
-    wide: per edge, a lower and an upper bound line (slope, intercept) of the covered columns
-    of a row in pixel units, widened by a margin that covers the rounding of the edge test
-    (the test itself still decides). boxes: the inclusive pixel box c0, r0, c1, r1.
-
-    The face loop is one function body, not an inlined helper per face: numba counts
-    references of arrays passed into inlined code with early returns, two atomic operations
-    per array and face.
+    eye: drawn after the others, see :func:`_raster_band`). span, set only for boxes at
+    least 2·LANES columns wide: per edge, a lower and an upper bound line (slope, intercept)
+    of the covered columns of a row in pixel units, widened by a margin that covers the
+    rounding of the edge test (the test itself still decides). boxes: the inclusive pixel
+    box c0, r0, c1, r1.
     """
     h, w = resolution[0], resolution[1]
-    dt = hv.dtype.type
-    near, far, cull = consts[0], consts[1], consts[4] != 0
-    half_w, half_h = dt(w / 2.0), dt(h / 2.0)
-    half, limit = dt(0.5), dt(max(w, h) + 1)
+    work = np.empty(SETUP_ROWS * SETUP_CHUNK, hv.dtype)
+    _setup_faces(hv, faces, v, resolution, consts, coef, boxes, valid, work)
     # the margin exceeds the rounding error of evaluating D_i in hv's dtype, in pixels
     eps = 8.0 * np.finfo(hv.dtype).eps
     x_max, y_max = w / 2.0 + 1.0, h / 2.0 + 1.0
     n_faces = faces.shape[0]
     for f in range(n_faces):
-        valid[f] = 0
-        k0, k1, k2 = faces[f, 0], faces[f, 1], faces[f, 2]
-        x0, x1, x2 = hv[v, k0, 0], hv[v, k1, 0], hv[v, k2, 0]
-        y0, y1, y2 = hv[v, k0, 1], hv[v, k1, 1], hv[v, k2, 1]
-        w0, w1, w2 = hv[v, k0, 2], hv[v, k1, 2], hv[v, k2, 2]
-        w_min = min(min(w0, w1), w2)
-        w_max = max(max(w0, w1), w2)
-        if not (w_max >= near and w_min <= far):
-            continue
-        if w_min > 0:
-            px0, px1, px2 = x0 / w0, x1 / w1, x2 / w2
-            py0, py1, py2 = y0 / w0, y1 / w1, y2 / w2
-            lo_x, hi_x = min(min(px0, px1), px2), max(max(px0, px1), px2)
-            lo_y, hi_y = min(min(py0, py1), py2), max(max(py0, py1), py2)
-            if math.isnan(px0) or math.isnan(px1) or math.isnan(px2):
-                lo_x, hi_x = dt(0.0), limit
-            if math.isnan(py0) or math.isnan(py1) or math.isnan(py2):
-                lo_y, hi_y = dt(0.0), limit
-        else:  # straddles the eye plane: the whole screen, clipped per pixel
-            lo_x = lo_y = dt(0.0)
-            hi_x = hi_y = limit
-        lo_x, hi_x = min(max(lo_x, dt(-1.0)), limit), min(max(hi_x, dt(-1.0)), limit)
-        lo_y, hi_y = min(max(lo_y, dt(-1.0)), limit), min(max(hi_y, dt(-1.0)), limit)
-        # pixel (r, c) has its center at (c + ½, r + ½)
-        c0 = max(_ceil(lo_x - half), 0)
-        r0 = max(_ceil(lo_y - half), 0)
-        c1 = min(_floor(hi_x - half), w - 1)
-        r1 = min(_floor(hi_y - half), h - 1)
-        if c1 < c0 or r1 < r0:
-            continue
-        cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
-        cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
-        e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
-        e3, e4, e5 = cy2 * w0 - w2 * cy0, w2 * cx0 - cx2 * w0, cx2 * cy0 - cy2 * cx0
-        e6, e7, e8 = cy0 * w1 - w0 * cy1, w0 * cx1 - cx0 * w1, cx0 * cy1 - cy0 * cx1
-        det = cx0 * e0 + cy0 * e1 + w0 * e2
-        # e − e is 0 for finite e and NaN for ±inf and NaN: one test for all nine
-        zero = (e0 - e0) + (e1 - e1) + (e2 - e2) + (e3 - e3) + (e4 - e4) + (e5 - e5)
-        if det == 0 or not (zero + (e6 - e6) + (e7 - e7) + (e8 - e8) == 0):
-            continue
-        if cull and w_min > 0 and det > 0:
-            continue  # seen from behind (clockwise in the image)
-        if det < 0:
-            e0, e1, e2, e3, e4, e5, e6, e7, e8 = -e0, -e1, -e2, -e3, -e4, -e5, -e6, -e7, -e8
-        adet = abs(det)
-        coef[f, 0], coef[f, 1], coef[f, 2], coef[f, 3], coef[f, 4] = e0, e1, e2, e3, e4
-        coef[f, 5], coef[f, 6], coef[f, 7], coef[f, 8] = e5, e6, e7, e8
-        coef[f, 9], coef[f, 10] = (e0 + e3 + e6) / adet, (e1 + e4 + e7) / adet
-        coef[f, 11] = (e2 + e5 + e8) / adet
-        boxes[f, 0], boxes[f, 1], boxes[f, 2], boxes[f, 3] = c0, r0, c1, r1
-        valid[f] = FRONT
-        if w_min > 0 and det > 0:
-            valid[f] = BACK
-            # 1/w is affine over the face: at most its nearest corner's; the margin covers
-            # the plane's rounding at any pixel of the image, centers just off an edge and
-            # the float32 rounding of the z-buffer's keys (2^-23 relative)
-            px, py, pz = abs(coef[f, 9]), abs(coef[f, 10]), abs(coef[f, 11])
-            spread = px * dt(x_max) + py * dt(y_max) + pz
-            nearest = dt(1.0) / w_min
-            margin = dt(64.0 * eps) * spread + dt(1e-3) * (px + py) + dt(1e-6) * nearest
-            coef[f, 12] = nearest + margin
-        if c1 - c0 < 2 * LANES:
+        if valid[f] == 0 or boxes[f, 2] - boxes[f, 0] < 2 * LANES:
             continue  # narrow: _raster_band tests its whole box rows
         # D_i(x) = (E_i1·y + E_i2) + E_i0·x ≥ 0 bounds x on one side: x ≥ or ≤
         # −(E_i1·y + E_i2)/E_i0
