@@ -988,16 +988,15 @@ def _view_pairs(v, face_id, depth, proj, faces, topology, orient, front, max_wal
     silhouette edge's ends in the views' projected vertices (B,V,2) flattened.
 
     face_id (H,W) (−1 empty), depth (H,W) (view depth, inf where empty) and proj (V,2) (the
-    projected vertices in pixels) of the view. Same
-    rules as the PyTorch ``antialias``: pairs of horizontally or vertically adjacent pixels
-    showing faces that are not alike neighbors, whose segment between the pixel centers
-    leaves the surface of the nearer pixel's face (followed across shared edges of alike
-    faces, at most max_walk) before it reaches the farther pixel's face; horizontal pairs keep
-    steep edges, vertical pairs flat ones. orient, front (F,): of view v
-    (:func:`_face_orientation`). Only pairs whose first pixel is near a silhouette edge are
-    tested (:func:`_mark_silhouettes`); mask (:func:`_pair_mask`) comes and is left all
-    zero, its rows' indexes too. The pairs come in :func:`_pair_rows`' order for all rows at
-    once.
+    projected vertices in pixels) of the view. Same rules as the PyTorch ``antialias``:
+    pairs of horizontally or vertically adjacent pixels showing faces that are not alike
+    neighbors, whose segment between the pixel centers leaves the surface of the nearer
+    pixel's face (followed across shared edges of alike faces, at most max_walk) before it
+    reaches the farther pixel's face; horizontal pairs keep steep edges, vertical pairs flat
+    ones. orient, front (F,): of view v (:func:`_face_orientation`). Only pairs whose first
+    pixel is near a silhouette edge are tested (:func:`_mark_silhouettes`); mask
+    (:func:`_pair_mask`) comes and is left all zero, its rows' indexes too. The pairs come
+    in :func:`_pair_rows`' order for all rows at once.
     """
     _mark_silhouettes(proj, faces, topology, orient, front, mask, face_id.shape[1])
     return _pair_rows(
