@@ -1908,9 +1908,10 @@ def _pixel(hv, i):
 def _project_view(hv, v, proj, cw):
     """Fill proj (V,2) with view v's vertices of hv (B,V,3) in pixels (:func:`_pixel`) and
     cw (V,) with their clip w."""
-    for i in range(hv.shape[1]):
-        proj[i, 0], proj[i, 1] = _pixel(hv[v], i)
-        cw[i] = hv[v, i, 2]
+    view = hv[v]
+    for i in range(view.shape[0]):
+        proj[i, 0], proj[i, 1] = _pixel(view, i)
+        cw[i] = view[i, 2]
 
 
 @njit(cache=True, inline="always")
