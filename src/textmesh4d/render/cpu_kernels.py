@@ -238,12 +238,12 @@ def _setup_faces(hv, faces, v, resolution, consts, coef, boxes, valid, work):
             work[o + 16 * S] = r1
             work[o + 17 * S] = zero if not draws else dt(BACK if behind else FRONT)
         for j in range(n):
-            f = first + j
+            f, o = first + j, 9 * S + j  # the rows as written above
             for i in range(13):
-                coef[f, i] = work[(9 + i) * S + j]
+                coef[f, i] = work[o + i * S]
             for i in range(4):
-                boxes[f, i] = int(work[(22 + i) * S + j])
-            valid[f] = int(work[26 * S + j])
+                boxes[f, i] = int(work[o + (13 + i) * S])
+            valid[f] = int(work[o + 17 * S])
 
 
 @njit(cache=True)
