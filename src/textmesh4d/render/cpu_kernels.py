@@ -143,8 +143,13 @@ SETUP_ROWS = 27
 """Values per face in the set-up's work array: 9 corner coordinates, 13 coef, 4 box, valid."""
 
 PREFETCH_AHEAD = 4
-"""Entries (runs, silhouette pairs) ahead whose image gradient the render's backward
-prefetches."""
+"""Silhouette pairs ahead whose image gradient the render's backward prefetches."""
+
+RUNS_AHEAD = 16
+"""Entries (runs, silhouette corrections) ahead, in face order, whose image gradient the
+render's backward prefetches: a face's runs are a few pixels each, so fewer entries ahead
+than this are not enough time for the gradient's rows to arrive from the last-level cache
+(at 10k faces 512², 4 entries ahead left the backward 0.13 ms per frame slower)."""
 
 
 @njit(cache=True, error_model="numpy")
@@ -2709,7 +2714,7 @@ def _render_backward(
                 )
                 sum_q, sum_r = q0 + q1 + q2, s_row[0] + s_row[1] + s_row[2]
                 for e in range(first, stop):  # run by run: its planes, shifted to its start
-                    _prefetch_run(grad_rgb, grouped, e + PREFETCH_AHEAD, n_ent, v * h, w)
+                    _prefetch_run(grad_rgb, grouped, e + RUNS_AHEAD, n_ent, v * h, w)
                     col, row = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0)
                     n, p = grouped[e, 3], (v * h + grouped[e, 1]) * w + grouped[e, 2]
                     e_run = (
@@ -2766,7 +2771,7 @@ def _render_backward(
             else:  # branch-free over the face's pixels: vector instructions
                 n_px = 0
                 for e in range(first, stop):
-                    _prefetch_run(grad_rgb, grouped, e + PREFETCH_AHEAD, n_ent, v * h, w)
+                    _prefetch_run(grad_rgb, grouped, e + RUNS_AHEAD, n_ent, v * h, w)
                     col, row, n = dt(grouped[e, 2] - c0), dt(grouped[e, 1] - r0), grouped[e, 3]
                     if n > 0:
                         src = np.uint64((v * h + grouped[e, 1]) * w + grouped[e, 2])
