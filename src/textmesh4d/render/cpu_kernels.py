@@ -142,14 +142,14 @@ SETUP_CHUNK = 256
 SETUP_ROWS = 27
 """Values per face in the set-up's work array: 9 corner coordinates, 13 coef, 4 box, valid."""
 
-PREFETCH_AHEAD = 4
+PAIRS_AHEAD = 4
 """Silhouette pairs ahead whose image gradient the render's backward prefetches."""
 
 RUNS_AHEAD = 16
 """Entries (runs, silhouette corrections) ahead, in face order, whose image gradient the
 render's backward prefetches: a face's runs are a few pixels each, so fewer entries ahead
 than this are not enough time for the gradient's rows to arrive from the last-level cache
-(at 10k faces 512², 4 entries ahead left the backward 0.13 ms per frame slower)."""
+(at 10k faces 512², 4 entries ahead left the backward about 0.15 ms per frame slower)."""
 
 
 @njit(cache=True, error_model="numpy")
@@ -2584,7 +2584,7 @@ def _render_backward(
     corr_pixel = np.empty(2 * n_pairs, np.int64)
     corr = np.empty((2 * n_pairs, 3), hv.dtype)
     for m in range(n_pairs):
-        ahead = min(m + PREFETCH_AHEAD, n_pairs - 1)  # (their gradients are gathers too)
+        ahead = min(m + PAIRS_AHEAD, n_pairs - 1)  # (their gradients are gathers too)
         _prefetch(grad_rgb, pairs[ahead, 0])
         _prefetch(grad_rgb, pairs[ahead, 1])
         ax, ay = _pixel(flat_hv, pairs[m, 2])
