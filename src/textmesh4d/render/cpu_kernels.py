@@ -439,7 +439,12 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
                         # index order: a later face wins only nearer; a back face also ties
                         # with a higher one
                         hit = hit & ((key > old) | (back & (key == old) & (face < held)))
-                        best[i, c] = key if hit else old
+                        # as a maximum, not a select of the loaded value, which the
+                        # compiler turns into a masked store (vmaskmovps): slow on some
+                        # CPUs, and the next face's loads of these pixels wait on it. A hit
+                        # is nearer than old, or equal to it (a back face's tie), so the
+                        # maximum is the select's value.
+                        best[i, c] = np.fmax(old, key if hit else np.float32(-np.inf))
                         fid[i, c] = face if hit else held
 
 
