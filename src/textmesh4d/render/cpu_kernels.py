@@ -130,6 +130,24 @@ def _prefetch(typingctx, arr, row):
     return types.void(arr, row), codegen
 
 
+@intrinsic
+def _max_no_nan(typingctx, a, b):
+    """max(a, b) of two floats of one type that are not NaN (LLVM's maxnum with the no-NaN
+    flag: one max instruction, where a select of a loaded value may become a masked store
+    and NumPy's fmax adds its NaN tests)."""
+    if not isinstance(a, types.Float) or a != b:
+        return None
+
+    def codegen(context, builder, signature, args):
+        ty = context.get_value_type(signature.args[0])
+        fn_type = ir.FunctionType(ty, [ty, ty])
+        name = "llvm.maxnum.f32" if signature.args[0] == types.float32 else "llvm.maxnum.f64"
+        fn = cgutils.get_or_insert_function(builder.module, fn_type, name)
+        return builder.call(fn, list(args), fastmath=("nnan",))
+
+    return a(a, b), codegen
+
+
 FRONT, BACK = 1, 2
 """States of a set-up face besides 0 (draws nothing): seen from the front (or across the eye
 plane), or from behind in front of the eye."""
@@ -324,6 +342,35 @@ def _bin_bands(boxes, valid, n_faces, n_bands, members):
     return offsets, members
 
 
+@njit(cache=True, inline="always")
+def _depth_test(x, x_last, old, held, row0, row1, row2, ex0, ex1, ex2, px, py_y, pz, inv_lo,
+                inv_hi, face, ties):  # fmt: skip
+    """The z-buffer's test of face ``face`` at one pixel of a chunk (:func:`_raster_band`):
+    (inverse depth, face id) after it, from the pixel's (old, held). x: the column's
+    image-centered x, x_last: that of the face's last column in the row; the edge functions
+    ``row_i + ex_i·x``, the inverse depth ``(px·x + py_y) + pz``; ties (a literal): whether
+    the face also wins a tie with a higher face (a face seen from behind). Scalars only, no
+    branch once ties is known: the chunk's loop becomes vector instructions.
+
+    The new inverse depth is a maximum (one instruction), not a select of the loaded value,
+    which the compiler turns into a masked store (vmaskmovps), slow on some CPUs (AMD Zen 3:
+    the next face's loads of those pixels wait on it); a hit is nearer than old or ties it,
+    so the maximum is the select's value. Every mask is a compare of 32-bit lanes when hv is
+    float32: a bool broadcast among them (the group's flag, now the literal ties) or a
+    lane-index compare in 64 bits made the compiler pack the masks to 16 bits and back.
+    """
+    inv = (px * x + py_y) + pz
+    key = np.float32(inv)
+    inside = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
+    inside = inside & (inv >= inv_lo) & (inv <= inv_hi) & (x <= x_last)
+    # −inf outside: it never beats old, nor ties a face (held ≥ 0 holds a finite key)
+    cand = key if inside else np.float32(-np.inf)
+    hit = cand > old
+    if ties:  # index order: a back face comes after the others, so it wins ties with higher
+        hit = hit | ((cand == old) & (face < held))
+    return _max_no_nan(old, cand), face if hit else held
+
+
 @njit(cache=True)
 def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, best, fid):
     """Z-buffer of one band of rows: fid (ROWS_PER_BAND, W + LANES) int32 gets the visible face
@@ -424,28 +471,27 @@ def _raster_band(band, offsets, members, coef, span, boxes, h, consts, xcol, bes
                 # unsigned indices: numba's negative-index wraparound would keep the chunk
                 # scalar
                 i = np.uint64(r - row_lo)
+                # the chunk's columns in the box: x ≤ the last one's (xcol grows by exactly 1
+                # per column)
+                x_last = xcol[max(ce, 0)]
                 for start in range(cs, ce + 1, LANES):
                     first = np.uint64(start)
-                    n_in = np.int32(ce + 1 - start)  # the chunk's columns in the box, by lane
-                    for j in range(np.uint64(LANES)):
-                        c = first + j
-                        x = xcol[c]
-                        inv = (px * x + py_y) + pz
-                        key = np.float32(inv)
-                        old = best[i, c]
-                        held = fid[i, c]
-                        hit = (row0 + ex0 * x >= 0) & (row1 + ex1 * x >= 0) & (row2 + ex2 * x >= 0)
-                        hit = hit & (inv >= inv_lo) & (inv <= inv_hi) & (np.int32(j) < n_in)
-                        # index order: a later face wins only nearer; a back face also ties
-                        # with a higher one
-                        hit = hit & ((key > old) | (back & (key == old) & (face < held)))
-                        # as a maximum, not a select of the loaded value, which the
-                        # compiler turns into a masked store (vmaskmovps): slow on some
-                        # CPUs, and the next face's loads of these pixels wait on it. A hit
-                        # is nearer than old, or equal to it (a back face's tie), so the
-                        # maximum is the select's value.
-                        best[i, c] = np.fmax(old, key if hit else np.float32(-np.inf))
-                        fid[i, c] = face if hit else held
+                    # one loop per group: a literal ``ties`` leaves the front faces' loop
+                    # without the tie test
+                    if back:
+                        for j in range(np.uint64(LANES)):
+                            c = first + j
+                            best[i, c], fid[i, c] = _depth_test(
+                                xcol[c], x_last, best[i, c], fid[i, c], row0, row1, row2, ex0,
+                                ex1, ex2, px, py_y, pz, inv_lo, inv_hi, face, True,
+                            )  # fmt: skip
+                    else:
+                        for j in range(np.uint64(LANES)):
+                            c = first + j
+                            best[i, c], fid[i, c] = _depth_test(
+                                xcol[c], x_last, best[i, c], fid[i, c], row0, row1, row2, ex0,
+                                ex1, ex2, px, py_y, pz, inv_lo, inv_hi, face, False,
+                            )  # fmt: skip
 
 
 @njit(cache=True)
