@@ -190,6 +190,7 @@ def _setup_faces(hv, faces, v, resolution, consts, coef, boxes, valid, work):
     near, far, cull = consts[0], consts[1], consts[4] != 0
     half_w, half_h = dt(w / 2.0), dt(h / 2.0)
     half, limit, zero, one = dt(0.5), dt(max(w, h) + 1), dt(0.0), dt(1.0)
+    last_c, last_r = dt(w - 1), dt(h - 1)
     # the margin exceeds the rounding error of evaluating D_i in hv's dtype, in pixels
     eps = 8.0 * np.finfo(hv.dtype).eps
     x_max, y_max = dt(w / 2.0 + 1.0), dt(h / 2.0 + 1.0)
@@ -224,10 +225,12 @@ def _setup_faces(hv, faces, v, resolution, consts, coef, boxes, valid, work):
             lo_x, hi_x = min(max(lo_x, -one), limit), min(max(hi_x, -one), limit)
             lo_y, hi_y = min(max(lo_y, -one), limit), min(max(hi_y, -one), limit)
             # pixel (r, c) has its center at (c + ½, r + ½)
-            c0 = max(_ceil(lo_x - half), 0)
-            r0 = max(_ceil(lo_y - half), 0)
-            c1 = min(_floor(hi_x - half), w - 1)
-            r1 = min(_floor(hi_y - half), h - 1)
+            # in hv's dtype (exact small integers): int64 lanes would need conversions that
+            # AVX2 lacks and masks of another width
+            c0 = max(np.ceil(lo_x - half), zero)
+            r0 = max(np.ceil(lo_y - half), zero)
+            c1 = min(np.floor(hi_x - half), last_c)
+            r1 = min(np.floor(hi_y - half), last_r)
             cx0, cx1, cx2 = x0 - half_w * w0, x1 - half_w * w1, x2 - half_w * w2
             cy0, cy1, cy2 = y0 - half_h * w0, y1 - half_h * w1, y2 - half_h * w2
             e0, e1, e2 = cy1 * w2 - w1 * cy2, w1 * cx2 - cx1 * w2, cx1 * cy2 - cy1 * cx2
