@@ -359,7 +359,7 @@ def _depth_test(x, x_last, old, held, row0, row1, row2, ex0, ex1, ex2, px, py_y,
     which the compiler turns into a masked store (vmaskmovps), slow on some CPUs (AMD Zen 3:
     the next face's loads of those pixels wait on it); a hit is nearer than old or ties it,
     so the maximum is the select's value. Every mask is a compare of 32-bit lanes when hv is
-    float32: a bool broadcast among them (the group's flag, now the literal ties) or a
+    float32: a bool broadcast among them (hence the literal ties rather than a flag) or a
     lane-index compare in 64 bits made the compiler pack the masks to 16 bits and back.
     """
     inv = (px * x + py_y) + pz
