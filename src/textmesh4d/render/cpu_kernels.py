@@ -2223,10 +2223,12 @@ def _shade_band(
                             2, t0 + dt(j), s0, s1, z0, z1, pn, pp, pa, has_colors, gray,
                             ambient, light, eye,
                         )  # fmt: skip
-                for j in range(min(SHADE_LANES, end - start)):
-                    cc = start + j
-                    p = (v * h + r) * w + cc
-                    face_id[v, r, cc], depth[dr, cc] = f, buf[0, j]
+                # unsigned indices: no wraparound selects per pixel
+                vv, rr, c_first = np.uint64(v), np.uint64(r), np.uint64(start)
+                p_first = np.uint64((v * h + r) * w + start)
+                for j in range(np.uint64(min(SHADE_LANES, end - start))):
+                    cc, p = c_first + j, p_first + j
+                    face_id[vv, rr, cc], depth[dr, cc] = f, buf[0, j]
                     rgb[p, 0], rgb[p, 1], rgb[p, 2], alpha[p] = buf[1, j], buf[2, j], buf[3, j], 1.0
 
 
