@@ -20,6 +20,12 @@ J^s stays fixed. Each step
 offsets (L,V,3), V_i = V_s + O_i, with the regularizers defined for it: L-SR (ARAP),
 smoothness of the offsets ``1/(L−1) Σ_i ‖O_i − O_{i+1}‖₁/|V|`` and dof; G-SR needs
 Jacobians and does not apply.
+
+``deformation="rig"`` (Var-B) moves the canonical vertices through a rig of
+``rig_handles`` rigid handles blended by skinning weights
+(:class:`~textmesh4d.dynamic.rig.RigDeformation`): per frame and handle a rotation
+(learning rate ``lr_rotations``) and a translation (``lr_translations``); the same L-SR,
+smoothness (of the displacements V_i − V_s) and dof terms as Var-A, no G-SR.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from textmesh4d.config import param
+from textmesh4d.dynamic.rig import RigDeformation
 from textmesh4d.errors import ConfigError
 from textmesh4d.geometry.jacobian_field import JacobianDeformationField
 from textmesh4d.geometry.mesh import Mesh
@@ -69,9 +76,19 @@ class DynamicStageConfig:
     """Distance range of sampled orbit cameras (scene units)."""
     fov_deg: float = param(40.0, gt=0, lt=180)
     """Vertical field of view of sampled orbit cameras, degrees."""
-    deformation: Literal["jacobian", "vertex"] = "jacobian"
+    deformation: Literal["jacobian", "vertex", "rig"] = "jacobian"
     """``jacobian``: per-face Jacobians + Poisson + rigid transform (the method);
-    ``vertex``: free per-vertex offsets (Var-A)."""
+    ``vertex``: free per-vertex offsets (Var-A); ``rig``: rigid handles blended by
+    skinning weights (Var-B, :mod:`textmesh4d.dynamic.rig`)."""
+    rig_handles: int = param(24, ge=1)
+    """``deformation="rig"``: number K of handles, farthest-point sampled on the canonical
+    mesh's vertices (at most the vertex count)."""
+    rig_falloff: float = param(1.0, gt=0)
+    """``deformation="rig"``: falloff of the heat-diffusion skinning weights, the diffusion
+    length sqrt(t) in units of the handle spacing sqrt(area / K); larger blends more
+    handles into each vertex (smoother, softer)."""
+    rig_influences: int = param(4, ge=1)
+    """``deformation="rig"``: nonzero skinning weights kept per vertex (the largest)."""
     lr_jacobians: float = param(0.01, gt=0)
     """Adam learning rate of the Jacobian offsets ΔJ_i."""
     lr_rotations: float = param(0.01, gt=0)
@@ -149,6 +166,8 @@ class DynamicResult:
     """Steps skipped because a gradient held NaN or Inf."""
     seconds: float = 0.0
     """Wall time of the optimization."""
+    rig: RigDeformation | None = None
+    """The optimized rig (``deformation="rig"``), else None."""
 
 
 class DynamicStage:
@@ -176,12 +195,14 @@ class DynamicStage:
         self.config = config or DynamicStageConfig()
         cfg = self.config
         device = mesh.vertices.device
-        self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
+        # drawn on the CPU: the same seed gives the same cameras and samples on every device
+        self.generator = torch.Generator().manual_seed(cfg.seed)
         # each step's images go into the memory of the last step's (CPU; no fresh pages)
         self.render_buffers = RenderBuffers()
         self.solver: PoissonSolver | None = None
         self.field: JacobianDeformationField | None = None
         self.vertex_offsets: Tensor | None = None
+        self.rig: RigDeformation | None = None
         if cfg.deformation == "jacobian":
             self.solver = PoissonSolver(mesh.vertices, mesh.faces)
             self.field = JacobianDeformationField(
@@ -209,6 +230,24 @@ class DynamicStage:
                 eye = torch.eye(3, dtype=mesh.vertices.dtype, device=device)
                 solver = PoissonSolver(mesh.vertices, mesh.faces)
                 self.canonical = solver.solve(eye + static_offsets.to(mesh.vertices)).detach()
+        if cfg.deformation == "rig":
+            self.rig = RigDeformation(
+                self.canonical,
+                mesh.faces,
+                cfg.num_frames,
+                cfg.rig_handles,
+                falloff=cfg.rig_falloff,
+                max_influences=cfg.rig_influences,
+            )
+            groups = [
+                {"params": [self.rig.rotations], "lr": cfg.lr_rotations, "name": "rotations"},
+                {
+                    "params": [self.rig.translations],
+                    "lr": cfg.lr_translations,
+                    "name": "translations",
+                },
+            ]
+        elif cfg.deformation == "vertex":
             self.vertex_offsets = torch.zeros(
                 cfg.num_frames,
                 *mesh.vertices.shape,
@@ -244,6 +283,8 @@ class DynamicStage:
         if self.field is not None:
             _, frames = self.field()
             return frames
+        if self.rig is not None:
+            return self.rig()
         return self.canonical + self.vertex_offsets
 
     def losses(self, step: int) -> tuple[list[LossTerm], dict[str, float]]:
@@ -262,9 +303,8 @@ class DynamicStage:
                 smooth = smoothness_loss(jacobians, jdf.translations, jdf.rotations)
                 terms.append(LossTerm("smooth", smooth, cfg.lambda_smooth))
         elif cfg.use_smooth:
-            terms.append(
-                LossTerm("smooth", _offset_smoothness(self.vertex_offsets), cfg.lambda_smooth)
-            )
+            offsets = self.vertex_offsets if self.rig is None else frames - self.canonical
+            terms.append(LossTerm("smooth", _offset_smoothness(offsets), cfg.lambda_smooth))
         if self.arap is not None:
             terms.append(LossTerm("lsr", self.arap(frames), cfg.lambda_lsr))
         if self.dof_samples is not None:
@@ -283,6 +323,7 @@ class DynamicStage:
             "vertex_offsets": (
                 self.vertex_offsets.detach().clone() if self.vertex_offsets is not None else None
             ),
+            "rig": self.rig.state_dict() if self.rig is not None else None,
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
         }
@@ -294,6 +335,8 @@ class DynamicStage:
                 self.field.load_state_dict(state["field"])
             if self.vertex_offsets is not None:
                 self.vertex_offsets.copy_(state["vertex_offsets"])
+            if self.rig is not None:
+                self.rig.load_state_dict(state["rig"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
 
@@ -347,7 +390,9 @@ class DynamicStage:
         with torch.no_grad():
             frames = self.frames().detach().to(torch.float32)
         offsets = None if self.vertex_offsets is None else self.vertex_offsets.detach().clone()
-        return DynamicResult(frames, self.canonical, self.field, offsets, history, skipped, seconds)
+        return DynamicResult(
+            frames, self.canonical, self.field, offsets, history, skipped, seconds, self.rig
+        )
 
     # ------------------------------------------------------------------ internals
     def _cameras(self, step: int) -> tuple[Cameras, Tensor | None]:

@@ -2,6 +2,7 @@
 
 A sample is a face index and barycentric coordinates, so the same samples can be read off
 any mesh with the same faces (the canonical mesh and every frame of a sequence).
+:func:`farthest_point_sampling` picks well-spread vertices (the handles of a rig).
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ def sample_surface(
 
     Faces are drawn with probability proportional to their area (with replacement), and a
     point uniformly inside the chosen triangle (``b = (1 − √u, √u (1 − v), √u v)`` for
-    ``u, v`` uniform in [0, 1)). ``generator`` (on the vertices' device) makes the draw
-    reproducible.
+    ``u, v`` uniform in [0, 1)). ``generator`` makes the draw reproducible; the draw runs
+    on the generator's device (a CPU generator gives the same samples for CPU and CUDA
+    vertices) and the result is moved to the vertices' device.
 
     Returns ``face_index: (N,) long`` and ``barycentric: (N,3)`` in the vertices' dtype,
     both on the vertices' device, with ``N = num_points``.
@@ -34,10 +36,12 @@ def sample_surface(
     total = areas.sum()
     if not bool(torch.isfinite(total)) or float(total) <= 0.0:
         raise MeshError("cannot sample a surface whose total area is zero or not finite")
-    face_index = torch.multinomial(areas, num_points, replacement=True, generator=generator)
-    uv = torch.rand(
-        num_points, 2, generator=generator, device=vertices.device, dtype=vertices.dtype
-    )
+    draw_on = generator.device if generator is not None else vertices.device
+    face_index = torch.multinomial(
+        areas.to(draw_on), num_points, replacement=True, generator=generator
+    ).to(vertices.device)
+    uv = torch.rand(num_points, 2, generator=generator, device=draw_on, dtype=vertices.dtype)
+    uv = uv.to(vertices.device)
     root = uv[:, 0].sqrt()
     barycentric = torch.stack([1.0 - root, root * (1.0 - uv[:, 1]), root * uv[:, 1]], dim=-1)
     return face_index, barycentric
@@ -62,3 +66,23 @@ def interpolate_points(
     points = weights[:, 0, None] * vertices[..., corners[:, 0], :]
     points = points + weights[:, 1, None] * vertices[..., corners[:, 1], :]
     return points + weights[:, 2, None] * vertices[..., corners[:, 2], :]
+
+
+def farthest_point_sampling(points: Tensor, count: int) -> Tensor:
+    """Indices (count,) long of ``count`` well-spread rows of ``points: (N,3)``.
+
+    Greedy farthest-point sampling in Euclidean distance: the first index is the point
+    farthest from the points' mean, each next one the point farthest from all chosen so
+    far (ties to the lowest index). Deterministic; ``count`` must lie in [1, N].
+    """
+    n = points.shape[0]
+    if not 1 <= count <= n:
+        raise MeshError(f"cannot pick {count} of {n} points")
+    p = points.detach()
+    chosen = torch.empty(count, dtype=torch.long, device=p.device)
+    distance = ((p - p.mean(0)) ** 2).sum(-1)
+    for i in range(count):
+        chosen[i] = distance.argmax()
+        step = ((p - p[chosen[i]]) ** 2).sum(-1)
+        distance = step if i == 0 else torch.minimum(distance, step)
+    return chosen
