@@ -283,7 +283,8 @@ def _model_targets(ids: list[str] | None, preset: str | None) -> list[tuple[str,
 @models_app.command("list")
 def models_list(
     preset: Annotated[
-        str | None, typer.Option(help="Only the models of this preset (paper, cpu-tiny).")
+        str | None,
+        typer.Option(help="Only the models of this preset (paper, paper-lowvram, ...)."),
     ] = None,
 ) -> None:
     """Known models, what uses them, and whether they are in the local cache."""
@@ -303,7 +304,7 @@ def models_list(
             f"{mark}  {name}  {size}  [{', '.join(used) or 'optional'}]  {spec.purpose if spec else ''}"
         )
     if preset and not users.get(preset):
-        typer.echo(f"preset {preset} needs no downloaded models (tiny random priors)")
+        typer.echo(f"preset {preset} needs no downloaded models (random-weight priors)")
 
 
 @models_app.command("download")
@@ -341,7 +342,7 @@ def models_check(
 
     targets = _model_targets(ids, preset)
     if not targets:
-        typer.echo(f"preset {preset} needs no downloaded models (tiny random priors)")
+        typer.echo(f"preset {preset} needs no downloaded models (random-weight priors)")
     for source, filename in targets:
         status = check_model(source, filename)
         typer.echo(
@@ -396,7 +397,9 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
 _OUT = typer.Option("--out", help="Run directory (default: runs/<prompt>-<date>-<time>).")
 _PRESET = typer.Option(
     "--preset",
-    help="paper (the method's models and settings; GPU) or cpu-tiny (tiny random priors).",
+    help="paper (the method's models and settings; GPU), paper-lowvram (paper with the memory "
+    "levers on), paper-rehearsal (paper with full-size random weights: no downloads) or "
+    "cpu-tiny (tiny random priors).",
 )
 _SEED = typer.Option("--seed", help="Seed of every random draw (stages and priors).")
 _FRAMES = typer.Option("--frames", help="Animation frames L.")

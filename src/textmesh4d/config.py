@@ -182,6 +182,7 @@ def from_dict(cls: type[T], data: dict, _prefix: str = "") -> T:
     """Build config ``cls`` from a (nested) dict; unknown keys are an error."""
     hints = get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
+    data = _resolve_aliases(cls, data, names)
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(
@@ -191,6 +192,28 @@ def from_dict(cls: type[T], data: dict, _prefix: str = "") -> T:
     cfg = cls(**kwargs)
     validate(cfg, _prefix)
     return cfg
+
+
+def _aliases(cls: type) -> dict[str, str]:
+    """Old key → dotted new key, declared by a config class as ``__config_aliases__``
+    (for fields that moved into a section; the old keys keep working)."""
+    return dict(getattr(cls, "__config_aliases__", {}))
+
+
+def _resolve_aliases(cls: type, data: dict, names: set[str]) -> dict:
+    """``data`` with the keys of ``cls``'s aliases moved to the nested places they name."""
+    aliases = {k: v for k, v in _aliases(cls).items() if k in data and k not in names}
+    if not aliases:
+        return data
+    data = dict(data)
+    for old, new in aliases.items():
+        *sections, last = new.split(".")
+        node = data
+        for section in sections:
+            node[section] = dict(node.get(section) or {})
+            node = node[section]
+        node[last] = data.pop(old)
+    return data
 
 
 def validate(cfg: Any, _prefix: str = "") -> None:
@@ -229,8 +252,13 @@ def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
         key = key.strip().lstrip("-")
         parts = key.split(".")
         node, klass = data, type(cfg)
-        for i, part in enumerate(parts):
+        i = 0
+        while i < len(parts):
+            part = parts[i]
             names = {f.name for f in dataclasses.fields(klass)}
+            if part not in names and part in _aliases(klass):
+                parts[i : i + 1] = _aliases(klass)[part].split(".")
+                continue
             if part not in names:
                 where = ".".join(parts[:i]) or type(cfg).__name__
                 raise ConfigError(f"unknown config key {key} ({part!r} is not a field of {where})")
@@ -246,6 +274,7 @@ def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
                 if not dataclasses.is_dataclass(hint):
                     raise ConfigError(f"unknown config key {key} ({part!r} has no fields)")
                 node, klass = node[part], hint
+            i += 1
     return from_dict(type(cfg), data)
 
 

@@ -120,7 +120,7 @@ class PipelineConfig:
     seed: int = 0
     """Seed of every random draw of the run (stages and priors)."""
     preset: str = "paper"
-    """Name of the preset the run started from (paper or cpu-tiny)."""
+    """Name of the preset the run started from (paper, paper-rehearsal, paper-lowvram, cpu-tiny)."""
     device: str = "auto"
     """Torch device: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda``, ``cuda:1``..."""
     from_mesh: str | None = None
@@ -183,8 +183,20 @@ def cpu_tiny_config() -> PipelineConfig:
     return cfg
 
 
+def paper_rehearsal_config() -> PipelineConfig:
+    """``paper`` exactly with full-size random weights (nothing to download; outputs meaningless)."""
+    return PipelineConfig(preset="paper-rehearsal", priors=get_preset("paper-rehearsal"))
+
+
+def paper_lowvram_config() -> PipelineConfig:
+    """``paper`` with the priors' memory levers on (guidance/presets.py: paper-lowvram)."""
+    return PipelineConfig(preset="paper-lowvram", priors=get_preset("paper-lowvram"))
+
+
 PIPELINE_PRESETS: dict[str, Callable[[], PipelineConfig]] = {
     "paper": paper_config,
+    "paper-rehearsal": paper_rehearsal_config,
+    "paper-lowvram": paper_lowvram_config,
     "cpu-tiny": cpu_tiny_config,
 }
 """Preset name → full pipeline config."""
@@ -365,8 +377,9 @@ class _Run:
         self.guidance_video = build_guidance(p.video, cfg.prompt, device=self.device)
         if p.uses_random_weights:
             log.warning(
-                "the priors of preset %s have tiny RANDOM weights: outputs show the plumbing only",
+                "the priors of preset %s have RANDOM weights (%s): outputs show the plumbing only",
                 p.name,
+                ", ".join(p.weight_sources),
             )
         if not cfg.from_mesh:
             self.static = StaticStage(

@@ -32,18 +32,16 @@ from torch import Tensor
 from textmesh4d.config import param
 from textmesh4d.errors import ConfigError, ModelNotAvailableError
 from textmesh4d.guidance.base import CameraProposal, GuidanceInput, GuidanceOutput
+from textmesh4d.guidance.loading import ModelLoadingConfig, flat_loading_keys
 from textmesh4d.guidance.models import load_diffusion_components, resolve_file, resolve_folder
 from textmesh4d.guidance.prompts import PromptConfig, PromptEmbeddings
 from textmesh4d.guidance.score_distillation import (
-    AttentionBackend,
     CFGConvention,
     DiffusionComponents,
     DistillationConfig,
     LatentScoreDistillation,
-    Precision,
     TimestepSchedule,
     VaeEncodeConfig,
-    WeightSource,
     distillation_step,
     predict_x0,
     resize_images,
@@ -292,6 +290,7 @@ class MVDreamCameraConfig:
     """Side of the square renders proposed."""
 
 
+@flat_loading_keys
 @dataclass
 class MVDreamConfig:
     """MVDream multi-view SDS."""
@@ -303,12 +302,9 @@ class MVDreamConfig:
     already is a MVDream UNet (diffusers layout with the camera embedding)."""
     checkpoint_file: str = "sd-v2.1-base-4view.pt"
     """Checkpoint file name inside the ``checkpoint`` repository or folder."""
-    weights: WeightSource = WeightSource.PRETRAINED
-    """Published weights, or tiny random ones of the same architecture (tests, cpu-tiny)."""
-    precision: Precision = Precision.AUTO
-    """Weight dtype: fp16 on CUDA and fp32 on CPU by default."""
-    attention: AttentionBackend = AttentionBackend.SDPA
-    """Kernel of the cross-attention layers (self-attention is always the multi-view SDPA)."""
+    loading: ModelLoadingConfig = param(default_factory=ModelLoadingConfig)
+    """Weight source, dtype, and kernel of the cross-attention layers (self-attention is
+    always the multi-view SDPA)."""
     n_views: int = param(4, ge=1)
     """Views per object, contiguous in the batch."""
     resolution: int = param(256, ge=8)

@@ -3,6 +3,12 @@
 - ``paper``: the models and settings of the method (GPU): MVDream (scale 50, x0
   reconstruction) plus Stable Diffusion 2.1 base SDS (scale 100) for the static stage,
   ZeroScope v2 576w video SDS (scale 100, 320×576) for the dynamic stage.
+- ``paper-rehearsal``: ``paper`` exactly with full-size random weights built from the
+  shipped config files (``weights=random``): paper scale without downloading a byte;
+  outputs are meaningless and described so (``random_weights: true``).
+- ``paper-lowvram``: ``paper`` with the memory levers on (fp16 on CUDA, SDPA, the VAE
+  one image per call with activation checkpointing, 4 video frames through the VAE with
+  gradient).
 - ``cpu-tiny``: tiny random-weight priors of the same architectures built from config,
   tiny resolutions: the whole plumbing on a laptop in seconds. Its outputs are not
   meaningful and every description of it says so (``random_weights: true``).
@@ -17,7 +23,7 @@ from typing import Literal
 from textmesh4d.config import to_dict
 from textmesh4d.errors import ConfigError
 from textmesh4d.guidance.mvdream import MVDreamCameraConfig, MVDreamConfig
-from textmesh4d.guidance.score_distillation import Precision, WeightSource
+from textmesh4d.guidance.score_distillation import AttentionBackend, Precision, WeightSource
 from textmesh4d.guidance.sds import SDSConfig
 from textmesh4d.guidance.video import VideoSDSConfig
 from textmesh4d.guidance.vsd import VSDConfig
@@ -48,13 +54,20 @@ class PriorsPreset:
     def uses_random_weights(self) -> bool:
         """True when any prior of the preset has random weights."""
         configs = (self.mvdream, self.static_2d_config, self.video)
-        return any(c.weights is WeightSource.TINY_RANDOM for c in configs)
+        return any(c.weights.is_random for c in configs)
+
+    @property
+    def weight_sources(self) -> list[str]:
+        """The weight sources of the priors the preset uses (3D, 2D, video), without repeats."""
+        sources = [c.weights.value for c in (self.mvdream, self.static_2d_config, self.video)]
+        return list(dict.fromkeys(sources))
 
     def describe(self) -> dict:
         """JSON-ready summary for a run's log and metrics.json."""
         info = {
             "preset": self.name,
             "random_weights": self.uses_random_weights,
+            "weights": self.weight_sources,
             "static_3d": {
                 "model": self.mvdream.checkpoint or self.mvdream.model,
                 "guidance_scale": self.mvdream.distill.guidance_scale,
@@ -71,8 +84,9 @@ class PriorsPreset:
             },
         }
         if self.uses_random_weights:
+            kind = "full-size random" if "random" in self.weight_sources else "tiny random"
             info["note"] = (
-                "priors have tiny random weights: results show the plumbing only, not the method's quality"
+                f"priors have {kind} weights: results show the plumbing only, not the method's quality"
             )
         return info
 
@@ -99,8 +113,38 @@ def cpu_tiny_preset() -> PriorsPreset:
     )
 
 
+def paper_rehearsal_preset() -> PriorsPreset:
+    """``paper`` exactly (architectures, resolutions, scales), with full-size random weights."""
+    preset = paper_preset()
+    preset.name = "paper-rehearsal"
+    for prior in (preset.mvdream, preset.sds, preset.vsd, preset.video):
+        prior.loading.weights = WeightSource.RANDOM
+    return preset
+
+
+def paper_lowvram_preset() -> PriorsPreset:
+    """``paper`` with the memory levers on: fp16 weights where the device has them (AUTO:
+    fp16 on CUDA), SDPA attention, VAE encoding one image per call with activation
+    checkpointing, and only 4 video frames differentiated through the VAE (4D-fy's
+    ``low_ram_vae``)."""
+    preset = paper_preset()
+    preset.name = "paper-lowvram"
+    for prior in (preset.mvdream, preset.sds, preset.vsd, preset.video):
+        prior.loading.precision = Precision.AUTO
+        prior.loading.attention = AttentionBackend.SDPA
+        prior.vae.chunk_size = 1
+        prior.vae.checkpoint = True
+    preset.video.vae.frames_with_grad = LOWVRAM_FRAMES_WITH_GRAD
+    return preset
+
+
+LOWVRAM_FRAMES_WITH_GRAD = 4
+"""Video frames differentiated through the VAE encoder in paper-lowvram (4D-fy's low-VRAM value)."""
+
 PRESETS: dict[str, Callable[[], PriorsPreset]] = {
     "paper": paper_preset,
+    "paper-rehearsal": paper_rehearsal_preset,
+    "paper-lowvram": paper_lowvram_preset,
     "cpu-tiny": cpu_tiny_preset,
 }
 """Preset name → constructor."""

@@ -18,6 +18,7 @@ from textmesh4d.guidance.base import Guidance
 from textmesh4d.guidance.models import ensure_available, load_diffusion_components
 from textmesh4d.guidance.mvdream import MVDreamConfig, MVDreamSDS, load_mvdream_components
 from textmesh4d.guidance.prompts import check_prompt
+from textmesh4d.guidance.random_weights import random_components
 from textmesh4d.guidance.score_distillation import (
     DiffusionComponents,
     WeightSource,
@@ -42,8 +43,8 @@ _TINY_KIND = {
 
 def required_models(config: PriorConfig) -> list[tuple[str, str | None]]:
     """(hub id or path, file name or None for a folder) of every model ``config`` loads."""
-    if config.weights is WeightSource.TINY_RANDOM:
-        return []
+    if config.weights.is_random:
+        return []  # built from config: nothing to download
     models: list[tuple[str, str | None]] = [(config.model, None)]
     if isinstance(config, MVDreamConfig) and config.checkpoint is not None:
         models.append((config.checkpoint, config.checkpoint_file))
@@ -67,6 +68,15 @@ def _components(config: PriorConfig, model: str, device: torch.device) -> Diffus
         place(parts.vae, device, dtype)
         place(parts.text_encoder, device)
         return parts
+    if config.weights is WeightSource.RANDOM:
+        seed = config.seed if config.seed is not None else 0
+        return random_components(
+            _TINY_KIND[type(config)],
+            seed,
+            model=model,
+            dtype=resolve_dtype(config.precision, device),
+            device=device,
+        )
     dtype = resolve_dtype(config.precision, device)
     if isinstance(config, MVDreamConfig):
         return load_mvdream_components(config, dtype, device)

@@ -82,6 +82,15 @@ class WeightSource(enum.Enum):
     """Published weights, loaded by hub id or local path (see guidance/models.py)."""
     TINY_RANDOM = "tiny-random"
     """Tiny random-weight models of the same architecture built from config (tests, cpu-tiny)."""
+    RANDOM = "random"
+    """The published architecture at full size with seeded random weights, built from the
+    config files shipped in guidance/model_configs (guidance/random_weights.py): nothing is
+    downloaded (paper-rehearsal)."""
+
+    @property
+    def is_random(self) -> bool:
+        """True for both random sources (outputs carry no meaning)."""
+        return self is not WeightSource.PRETRAINED
 
 
 @dataclass

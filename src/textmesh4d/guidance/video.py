@@ -20,15 +20,13 @@ from torch import Tensor
 from textmesh4d.config import param
 from textmesh4d.errors import ConfigError
 from textmesh4d.guidance.base import GuidanceInput, GuidanceOutput
+from textmesh4d.guidance.loading import ModelLoadingConfig, flat_loading_keys
 from textmesh4d.guidance.prompts import PromptConfig, PromptEmbeddings
 from textmesh4d.guidance.score_distillation import (
-    AttentionBackend,
     DiffusionComponents,
     DistillationConfig,
     LatentScoreDistillation,
-    Precision,
     VaeEncodeConfig,
-    WeightSource,
     distillation_step,
     resize_images,
     sds_gradient,
@@ -42,18 +40,15 @@ ZEROSCOPE_MODEL = "cerspense/zeroscope_v2_576w"
 MODELSCOPE_MODEL = "ali-vilab/text-to-video-ms-1.7b"
 
 
+@flat_loading_keys
 @dataclass
 class VideoSDSConfig:
     """Video SDS from a text-to-video UNet3D."""
 
     model: str = ZEROSCOPE_MODEL
     """Hub id or local folder of a diffusers text-to-video pipeline (ZeroScope, ModelScope)."""
-    weights: WeightSource = WeightSource.PRETRAINED
-    """Published weights, or tiny random ones of the same architecture (tests, cpu-tiny)."""
-    precision: Precision = Precision.AUTO
-    """Weight dtype: fp16 on CUDA and fp32 on CPU by default."""
-    attention: AttentionBackend = AttentionBackend.SDPA
-    """Attention kernel of the UNet."""
+    loading: ModelLoadingConfig = param(default_factory=ModelLoadingConfig)
+    """Weight source, dtype and attention kernel of the UNet3D, VAE and text encoder."""
     height: int = param(320, ge=8)
     """Frame height the model scores (ZeroScope v2 576w: 320)."""
     width: int = param(576, ge=8)

@@ -33,17 +33,15 @@ from torch import Tensor
 
 from textmesh4d.config import param
 from textmesh4d.guidance.base import GuidanceInput, GuidanceOutput
+from textmesh4d.guidance.loading import ModelLoadingConfig, flat_loading_keys
 from textmesh4d.guidance.prompts import PromptConfig, PromptEmbeddings
 from textmesh4d.guidance.score_distillation import (
-    AttentionBackend,
     CFGConvention,
     DiffusionComponents,
     DistillationConfig,
     LatentScoreDistillation,
-    Precision,
     TimestepSchedule,
     VaeEncodeConfig,
-    WeightSource,
     combine_cfg,
     distillation_step,
     freeze,
@@ -78,6 +76,7 @@ def _vsd_distill() -> DistillationConfig:
     )
 
 
+@flat_loading_keys
 @dataclass
 class VSDConfig:
     """Variational score distillation with a camera-conditioned LoRA."""
@@ -86,12 +85,9 @@ class VSDConfig:
     """Hub id or local folder of the pretrained Stable Diffusion pipeline."""
     lora_model: str | None = None
     """Pipeline whose UNet carries the LoRA; None: the pretrained UNet itself."""
-    weights: WeightSource = WeightSource.PRETRAINED
-    """Published weights, or tiny random ones of the same architecture (tests, cpu-tiny)."""
-    precision: Precision = Precision.AUTO
-    """Dtype of the frozen weights (the LoRA and camera embedding train in fp32)."""
-    attention: AttentionBackend = AttentionBackend.SDPA
-    """Attention kernel of the UNets."""
+    loading: ModelLoadingConfig = param(default_factory=ModelLoadingConfig)
+    """Weight source, dtype of the frozen weights (the LoRA and camera embedding train in
+    fp32) and attention kernel of the UNets."""
     resolution: int | None = param(None, ge=8)
     """Side of the square images scored; None: the model's native size."""
     distill: DistillationConfig = param(default_factory=_vsd_distill)
