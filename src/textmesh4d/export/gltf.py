@@ -150,6 +150,22 @@ def _min_max(a: np.ndarray) -> dict:
     return {"min": [float(x) for x in a.min(0)], "max": [float(x) for x in a.max(0)]}
 
 
+def add_surface(b: _Builder, attributes: dict, mesh: Mesh, split: _Split) -> int:
+    """Add ``TEXCOORD_0``, ``COLOR_0`` and ``_CANONICAL_INDEX`` to ``attributes``; the index accessor."""
+    canon = split.canonical
+    if split.texcoords is not None:
+        attributes["TEXCOORD_0"] = b.array(split.texcoords, "VEC2")
+    if mesh.vertex_colors is not None:
+        colors = mesh.vertex_colors.detach().cpu().float().clamp(0, 1).numpy()[canon]
+        attributes["COLOR_0"] = b.array(colors, "VEC3")
+    if len(canon) > _FLOAT_EXACT:
+        raise ExportError(
+            f"{len(canon)} glTF vertices: more than {_FLOAT_EXACT} cannot be indexed exactly"
+        )
+    attributes[CANONICAL_INDEX] = b.array(canon.astype(np.float32), "SCALAR")
+    return b.array(split.indices.reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER)
+
+
 def write_glb(sequence: MeshSequence, path: str | Path, *, force: bool = False) -> Path:
     """Write ``sequence`` as an animated GLB at ``path`` (atomic; see the module docstring).
 
@@ -181,17 +197,7 @@ def write_glb(sequence: MeshSequence, path: str | Path, *, force: bool = False) 
             np.float32
         )
         attributes["NORMAL"] = b.array(base_normals, "VEC3")
-    if split.texcoords is not None:
-        attributes["TEXCOORD_0"] = b.array(split.texcoords, "VEC2")
-    if mesh.vertex_colors is not None:
-        colors = mesh.vertex_colors.detach().cpu().float().clamp(0, 1).numpy()[canon]
-        attributes["COLOR_0"] = b.array(colors, "VEC3")
-    if count > _FLOAT_EXACT:
-        raise ExportError(
-            f"{count} glTF vertices: more than {_FLOAT_EXACT} cannot be indexed exactly"
-        )
-    attributes[CANONICAL_INDEX] = b.array(canon.astype(np.float32), "SCALAR")
-    indices = b.array(split.indices.reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER)
+    indices = add_surface(b, attributes, mesh, split)
 
     # Morph targets: min/max must precede the binary chunk, so a first pass measures them.
     bounds = [_min_max(position_delta(i)) for i in range(length)]
@@ -218,11 +224,6 @@ def write_glb(sequence: MeshSequence, path: str | Path, *, force: bool = False) 
         "targets": targets,
         "material": 0,
     }
-    material: dict = {
-        "name": "material",
-        "doubleSided": True,
-        "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 1.0},
-    }
     doc: dict = {
         "asset": {"version": "2.0", "generator": "textmesh4d"},
         "scene": 0,
@@ -239,7 +240,6 @@ def write_glb(sequence: MeshSequence, path: str | Path, *, force: bool = False) 
                 },
             }
         ],
-        "materials": [material],
         "animations": [
             {
                 "name": "animation",
@@ -251,12 +251,28 @@ def write_glb(sequence: MeshSequence, path: str | Path, *, force: bool = False) 
     offset = sequence.offset()
     if np.any(offset != 0):
         doc["nodes"][0]["translation"] = [float(x) for x in offset]
+    add_material(doc, b, mesh)
+    return write_document(path, doc, b)
+
+
+def add_material(doc: dict, b: _Builder, mesh: Mesh) -> None:
+    """Material 0 of ``doc``: matte PBR, with ``mesh.texture`` (PNG in ``b``) as base color."""
+    material: dict = {
+        "name": "material",
+        "doubleSided": True,
+        "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 1.0},
+    }
+    doc["materials"] = [material]
     if mesh.texture is not None:
         png = texture_to_png(mesh.texture)
         doc["images"] = [{"bufferView": b.view(len(png), png), "mimeType": "image/png"}]
         doc["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
         doc["textures"] = [{"source": 0, "sampler": 0}]
         material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
+
+
+def write_document(path: Path, doc: dict, b: _Builder) -> Path:
+    """Write ``doc`` with the accessors, views and binary blocks of ``b`` as a GLB (atomic)."""
     doc["accessors"], doc["bufferViews"] = b.accessors, b.views
     doc["buffers"] = [{"byteLength": b.length}]
 

@@ -1,0 +1,300 @@
+"""A rig as a skinned glTF 2.0 binary (.glb): joints, inverse bind matrices, a TRS animation.
+
+Layout of the files written here (glTF 2.0 specification, "Skins" and "Animations"):
+
+- node 0 ``mesh``: the skinned mesh (skin 0), at the scene's root with no transform of its
+  own (the spec and three.js agree on skinning only then). Its ``POSITION`` is the rest
+  mesh in world units (the normalization offset added in double precision, then stored
+  as float32), ``TEXCOORD_0``, ``COLOR_0`` and ``_CANONICAL_INDEX`` as in
+  :mod:`~textmesh4d.export.gltf` (seams split, welded back on reading), ``JOINTS_0`` /
+  ``WEIGHTS_0`` (and ``_1`` above 4 influences): each vertex's bones, largest weight
+  first, weights summing to 1;
+- node 1 ``root``: the root joint (identity, no weights) and parent of every bone;
+  nodes 2… ``bone_00`` …: one joint per bone, translated to the bone's bind point (the
+  weighted mean of the vertices it moves) in the bind pose;
+- skin 0: joints ``[root, bone_00, …]``, ``skeleton`` = root, inverse bind matrices
+  (identity for the root, the inverse of each bone's bind translation);
+- one animation: for every joint a LINEAR ``translation`` and ``rotation`` channel with
+  keyframe i at time i / fps, so that at keyframe i bone b moves rest vertex p to
+  ``R[i,b] p + t[i,b]`` (in the rig's units, offset included): playback passes exactly
+  through every decomposed frame;
+- the texture as the PBR base color, written by the morph-target exporter's code.
+
+``mesh.extras.textmesh4d`` records the fps and the rig's error (``rig.json`` has it all).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from textmesh4d.errors import ExportError
+from textmesh4d.export.gltf import (
+    CANONICAL_INDEX,
+    _Builder,
+    _Glb,
+    _local_matrix,
+    add_material,
+    add_surface,
+    split_seams,
+    write_document,
+)
+from textmesh4d.export.rig import Rig
+from textmesh4d.export.sequence import MeshSequence
+from textmesh4d.fileio import check_writable
+
+_UBYTE, _USHORT = 5121, 5123
+
+
+def rotation_quaternions(rotations: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (x, y, z, w) of (..., 3, 3) rotations, w >= 0 where possible.
+
+    Along the first axis (frames) each quaternion is flipped to the hemisphere of the
+    previous one, so that interpolating between keyframes takes the short way.
+    """
+    r = np.asarray(rotations, np.float64)
+    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    trace = m00 + m11 + m22
+    # the largest of the four |components| is computed from the diagonal, the rest from it
+    cand = np.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22, 1 + trace], -1)
+    big = np.argmax(cand, -1)
+    s = np.sqrt(np.maximum(np.take_along_axis(cand, big[..., None], -1)[..., 0], 1e-300)) * 2
+    x_big = np.stack(
+        [0.25 * s, (r[..., 0, 1] + r[..., 1, 0]) / s, (r[..., 0, 2] + r[..., 2, 0]) / s,
+         (r[..., 2, 1] - r[..., 1, 2]) / s], -1)  # fmt: skip
+    y_big = np.stack(
+        [(r[..., 0, 1] + r[..., 1, 0]) / s, 0.25 * s, (r[..., 1, 2] + r[..., 2, 1]) / s,
+         (r[..., 0, 2] - r[..., 2, 0]) / s], -1)  # fmt: skip
+    z_big = np.stack(
+        [(r[..., 0, 2] + r[..., 2, 0]) / s, (r[..., 1, 2] + r[..., 2, 1]) / s, 0.25 * s,
+         (r[..., 1, 0] - r[..., 0, 1]) / s], -1)  # fmt: skip
+    w_big = np.stack(
+        [(r[..., 2, 1] - r[..., 1, 2]) / s, (r[..., 0, 2] - r[..., 2, 0]) / s,
+         (r[..., 1, 0] - r[..., 0, 1]) / s, 0.25 * s], -1)  # fmt: skip
+    choice = big[..., None]
+    q = np.where(
+        choice == 0, x_big, np.where(choice == 1, y_big, np.where(choice == 2, z_big, w_big))
+    )
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., 3:] < 0, -q, q)
+    if q.ndim >= 2:
+        for i in range(1, q.shape[0]):  # keyframe to keyframe: the short way round
+            flip = (q[i] * q[i - 1]).sum(-1) < 0
+            q[i][flip] *= -1
+    return q
+
+
+def joint_tracks(rig: Rig, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bind points (B,3), keyframe translations (L,B,3) and rotations (L,B,4) of the bones.
+
+    With a bone's joint at bind point c (world units, ``c = c_rig + offset``) and the
+    inverse bind matrix translate(−c), a joint with rotation R and translation
+    ``R c_rig + t + offset`` moves world rest vertex ``p + offset`` to
+    ``R p + t + offset``: the rig's bone transform, in world units.
+    """
+    centers = rig.bind_positions()
+    rot = rig.rotations.numpy()
+    trans = np.einsum("lbij,bj->lbi", rot, centers) + rig.translations.numpy() + offset
+    return centers + offset, trans, rotation_quaternions(rot)
+
+
+def write_skinned_glb(
+    sequence: MeshSequence, rig: Rig, path: str | Path, *, force: bool = False
+) -> Path:
+    """Write ``rig`` (solved from ``sequence``) as a skinned, animated GLB at ``path`` (atomic).
+
+    ``sequence`` gives the mesh (faces, UVs, texture, colors), the fps and the offset; the
+    rig's rest and frames must be in its :meth:`MeshSequence.frame_positions` units
+    (:func:`~textmesh4d.export.rig.rig_sequence`). Raises OutputExistsError when ``path``
+    exists and not ``force``.
+    """
+    path = check_writable(path, force)
+    if path.suffix.lower() != ".glb":
+        raise ExportError(f"{path}: a skinned glTF binary must end in .glb")
+    mesh = sequence.mesh
+    if rig.rest.shape[0] != sequence.num_vertices:
+        raise ExportError(
+            f"the rig has {rig.rest.shape[0]} vertices, the sequence {sequence.num_vertices}"
+        )
+    offset = sequence.offset()
+    split = split_seams(mesh)
+    canon = split.canonical
+    num_bones, length = rig.num_bones, rig.num_frames
+    joints_count = num_bones + 1
+    sets = -(-min(rig.max_influences, 8) // 4)
+    bone_idx, weights = rig.influences(4 * sets)
+
+    b = _Builder()
+    base = (rig.rest.numpy() + offset)[canon].astype(np.float32)
+    attributes = {"POSITION": b.array(base, "VEC3", bounds=True)}
+    indices = add_surface(b, attributes, mesh, split)
+    component, dtype = (_UBYTE, np.uint8) if joints_count <= 256 else (_USHORT, np.uint16)
+    for s in range(sets):
+        cols = slice(4 * s, 4 * s + 4)
+        w = weights[canon, cols]
+        joint = np.where(w > 0, bone_idx[canon, cols] + 1, 0).astype(dtype)
+        attributes[f"JOINTS_{s}"] = b.array(joint, "VEC4", component)
+        attributes[f"WEIGHTS_{s}"] = b.array(_float32_weights(weights)[canon, cols], "VEC4")
+
+    centers, trans, quats = joint_tracks(rig, offset)
+    ibm = np.tile(np.eye(4), (joints_count, 1, 1))
+    ibm[1:, :3, 3] = -centers
+    ibm_acc = b.array(
+        ibm.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32), "MAT4", target=None
+    )
+    times = (np.arange(length, dtype=np.float64) / sequence.fps).astype(np.float32)
+    time_acc = b.array(times, "SCALAR", target=None, bounds=True)
+
+    samplers, channels = [], []
+
+    def track(node: int, translation: np.ndarray, rotation: np.ndarray) -> None:
+        for values, kind, path_name in ((translation, "VEC3", "translation"),
+                                        (rotation, "VEC4", "rotation")):  # fmt: skip
+            out = b.array(values.astype(np.float32), kind, target=None)
+            samplers.append({"input": time_acc, "output": out, "interpolation": "LINEAR"})
+            channels.append(
+                {"sampler": len(samplers) - 1, "target": {"node": node, "path": path_name}}
+            )
+
+    track(1, np.zeros((length, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (length, 1)))
+    for j in range(num_bones):
+        track(2 + j, trans[:, j], quats[:, j])
+
+    nodes = [
+        {"name": "mesh", "mesh": 0, "skin": 0},
+        {"name": "root", "children": list(range(2, 2 + num_bones))},
+    ]
+    nodes += [
+        {"name": f"bone_{j:02d}", "translation": [float(x) for x in centers[j]]}
+        for j in range(num_bones)
+    ]
+    primitive = {"attributes": attributes, "indices": indices, "mode": 4, "material": 0}
+    doc: dict = {
+        "asset": {"version": "2.0", "generator": "textmesh4d"},
+        "scene": 0,
+        "scenes": [{"nodes": [0, 1]}],
+        "nodes": nodes,
+        "meshes": [
+            {
+                "name": "mesh",
+                "primitives": [primitive],
+                "extras": {
+                    "textmesh4d": {
+                        "fps": sequence.fps,
+                        "rig": {"bones": num_bones, "rmse": rig.error.rmse, "max": rig.error.max},
+                    }
+                },
+            }
+        ],
+        "skins": [
+            {
+                "name": "rig",
+                "inverseBindMatrices": ibm_acc,
+                "skeleton": 1,
+                "joints": list(range(1, 2 + num_bones)),
+            }
+        ],
+        "animations": [{"name": "animation", "samplers": samplers, "channels": channels}],
+    }
+    add_material(doc, b, mesh)
+    return write_document(path, doc, b)
+
+
+def _float32_weights(weights: np.ndarray) -> np.ndarray:
+    """(V,K) float32 weights whose float32 sum is 1 (the largest absorbs the rounding)."""
+    w = weights.astype(np.float32)
+    rest = w[:, 1:].sum(1, dtype=np.float32)
+    w[:, 0] = np.float32(1.0) - rest
+    return w
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
+    """The skin of a GLB's first skinned mesh, evaluated at every keyframe of its animation.
+
+    Returns a dict of numpy arrays: ``rest`` (V,3) welded rest vertices (through
+    ``_CANONICAL_INDEX`` when present), ``faces`` (F,3), ``weights`` (V,J) dense over the
+    skin's joints, and per keyframe ``rotations`` (L,J,3,3) and ``translations`` (L,J,3)
+    of each joint's skinning matrix (joint world matrix · inverse bind matrix), so that
+    ``linear_blend_skinning(rest, weights, rotations, translations)`` gives the skinned
+    frames; ``times`` (L,) and ``fps``.
+    """
+    path = Path(path)
+    glb = _Glb(path)
+    doc = glb.doc
+    try:
+        node_index = next(i for i, n in enumerate(doc.get("nodes", [])) if "skin" in n)
+    except StopIteration:
+        raise ExportError(f"{path}: no skinned mesh in the file") from None
+    node = doc["nodes"][node_index]
+    skin = doc["skins"][node["skin"]]
+    prim = doc["meshes"][node["mesh"]]["primitives"][0]
+    attrs = prim["attributes"]
+    base = glb.accessor(attrs["POSITION"]).astype(np.float64)
+    count = len(base)
+    canon = (
+        np.rint(glb.accessor(attrs[CANONICAL_INDEX]).reshape(-1)).astype(np.int64)
+        if CANONICAL_INDEX in attrs
+        else np.arange(count)
+    )
+    first = np.full(int(canon.max()) + 1, -1, np.int64)
+    first[canon[::-1]] = np.arange(count)[::-1]
+    joints = skin["joints"]
+    dense = np.zeros((count, len(joints)))
+    s = 0
+    while f"JOINTS_{s}" in attrs:
+        j = glb.accessor(attrs[f"JOINTS_{s}"]).astype(np.int64)
+        w = glb.accessor(attrs[f"WEIGHTS_{s}"]).astype(np.float64)
+        for c in range(j.shape[1]):
+            np.add.at(dense, (np.arange(count), j[:, c]), w[:, c])
+        s += 1
+    ibm = (
+        glb.accessor(skin["inverseBindMatrices"])
+        .astype(np.float64)
+        .reshape(-1, 4, 4)
+        .transpose(0, 2, 1)
+        if "inverseBindMatrices" in skin
+        else np.tile(np.eye(4), (len(joints), 1, 1))
+    )
+    anim = doc.get("animations", [{}])[0]
+    tracks: dict[tuple[int, str], np.ndarray] = {}
+    times = None
+    for ch in anim.get("channels", []):
+        sampler = anim["samplers"][ch["sampler"]]
+        t = glb.accessor(sampler["input"]).reshape(-1).astype(np.float64)
+        times = t if times is None else times
+        tracks[(ch["target"]["node"], ch["target"]["path"])] = glb.accessor(
+            sampler["output"]
+        ).astype(np.float64)
+    times = np.zeros(1) if times is None else times
+    nodes = doc["nodes"]
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+
+    def world(index: int, k: int) -> np.ndarray:
+        m = np.eye(4)
+        while index is not None:
+            n = dict(nodes[index])
+            for key in ("translation", "rotation", "scale"):
+                if (index, key) in tracks:
+                    n[key] = tracks[(index, key)][k].tolist()
+            m = _local_matrix(n) @ m
+            index = parent.get(index)
+        return m
+
+    mats = np.array(
+        [[world(j, k) @ ibm[i] for i, j in enumerate(joints)] for k in range(len(times))]
+    )
+    indices = glb.accessor(prim["indices"]).reshape(-1).astype(np.int64)
+    fps = doc["meshes"][node["mesh"]].get("extras", {}).get("textmesh4d", {}).get("fps")
+    return {
+        "rest": base[first],
+        "faces": canon[indices].reshape(-1, 3),
+        "weights": dense[first],
+        "rotations": mats[..., :3, :3],
+        "translations": mats[..., :3, 3],
+        "times": times,
+        "fps": float(fps) if fps else 24.0,
+    }
