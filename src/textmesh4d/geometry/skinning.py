@@ -49,3 +49,82 @@ def linear_blend_skinning(
     # each handle's motion of every vertex: (..., K, V, 3), then blended over K
     moved = torch.einsum("...kij,vj->...kvi", rotations, rest) + translations.unsqueeze(-2)
     return torch.einsum("vk,...kvi->...vi", weights, moved)
+
+
+def heat_skinning_weights(
+    vertices: Tensor,
+    faces: Tensor,
+    handles: Tensor,
+    falloff: float = 1.0,
+    max_influences: int = 4,
+) -> Tensor:
+    """Smooth skinning weights (V,K) over K handle vertices by heat diffusion on the mesh.
+
+    With ``M`` the lumped (barycentric) vertex areas and ``L`` the cotangent Laplacian
+    (:func:`~textmesh4d.geometry.operators.cotangent_laplacian`, PSD) of the mesh,
+
+        (M + t·L) u_k = δ_k,   t = (falloff · s)²,   s = sqrt(area / K)
+
+    for every handle k (δ_k: 1 at the handle's vertex): one implicit heat step of time t
+    from a unit of heat at the handle, so ``u_k`` falls off over a surface distance of
+    about ``sqrt(t) = falloff · s``, ``s`` the spacing of K evenly spread handles (each
+    ``u_k`` integrates to 1: ``1ᵀ M u_k = 1``). One sparse LU factorization of
+    ``M + t·L`` serves all K right-hand sides. Then per vertex: clamp at 0 (obtuse
+    triangles can make ``L`` lose its sign pattern), keep the ``max_influences`` largest,
+    divide by their sum. A vertex no heat reaches (a connected component without a handle)
+    is bound with weight 1 to the nearest handle in space. The result is nonnegative,
+    each row sums to 1 (a partition of unity) and has at most ``max_influences`` nonzeros.
+
+    Args:
+        vertices: (V,3) rest positions. faces: (F,3) long.
+        handles: (K,) long vertex indices of the handles (distinct).
+        falloff: ``sqrt(t)`` in units of the handle spacing ``s`` (> 0).
+        max_influences: nonzero weights kept per vertex (≥ 1).
+
+    Returns:
+        (V,K) dense weights in the vertices' dtype and device (computed in float64 on the CPU).
+    """
+    import numpy as np
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    from textmesh4d.geometry.operators import face_areas, stiffness_entries, vertex_areas
+
+    if falloff <= 0 or max_influences < 1:
+        raise MeshError(
+            f"falloff must be > 0 and max_influences >= 1, got {falloff}, {max_influences}"
+        )
+    if handles.ndim != 1 or handles.numel() == 0:
+        raise MeshError(
+            f"handles must be a non-empty (K,) index tensor, got {tuple(handles.shape)}"
+        )
+    num_vertices, k = vertices.shape[0], handles.numel()
+    idx = handles.detach().cpu().long()
+    if int(idx.min()) < 0 or int(idx.max()) >= num_vertices or idx.unique().numel() != k:
+        raise MeshError(f"handles must be {k} distinct vertex indices in [0, {num_vertices})")
+    v64, f = vertices.detach().cpu().double(), faces.detach().cpu().long()
+    area = float(face_areas(v64, f).sum())
+    if not area > 0:
+        raise MeshError("cannot diffuse heat on a mesh whose total area is zero")
+    t = (falloff * (area / k) ** 0.5) ** 2
+    rows, cols, vals = stiffness_entries(v64, f)
+    lap = scipy.sparse.csc_matrix(
+        (vals.numpy(), (rows.numpy(), cols.numpy())), shape=(num_vertices, num_vertices)
+    )
+    mass = vertex_areas(v64, f).numpy()
+    # an unreferenced vertex has no area: a unit mass keeps the system regular
+    mass = np.where(mass > 0, mass, area / num_vertices)
+    system = (scipy.sparse.diags(mass) + t * lap).tocsc()
+    rhs = np.zeros((num_vertices, k))
+    rhs[idx.numpy(), np.arange(k)] = 1.0
+    heat = torch.from_numpy(scipy.sparse.linalg.splu(system).solve(rhs)).clamp_min(0.0)
+    keep = min(max_influences, k)
+    top, which = heat.topk(keep, dim=1)
+    sparse = torch.zeros_like(heat).scatter_(1, which, top)
+    total = sparse.sum(1, keepdim=True)
+    cold = total[:, 0] <= 0
+    if bool(cold.any()):
+        nearest = torch.cdist(v64[cold], v64[idx]).argmin(1)
+        sparse[cold] = torch.nn.functional.one_hot(nearest, k).double()
+        total[cold] = 1.0
+    return (sparse / total).to(dtype=vertices.dtype, device=vertices.device)

@@ -14,11 +14,16 @@ scale of score distillation's surrogate loss, for which the stage's regularizer 
 are set) or ``1/n`` for ``"mean"`` (n the number of elements).
 
 **Gradient noise.** With ``noise_sigma = σ > 0`` the gradient that reaches the rendered
-RGB frames gets ``σ·c·ε`` added, ``ε ~ N(0,1)`` drawn independently for every pixel and
-channel from the guidance's own seeded generator. σ is therefore measured against the
-derivative of the per-element loss: for ``l2`` that derivative is 2·residual, so σ = 0.2
-is as strong as a residual of 0.1. It stands in for the noisy, spatially inconsistent
-gradient of score distillation; the loss value itself is unchanged.
+RGB frames gets ``σ·c·ε`` added, ε a zero-mean Gaussian field of standard deviation 1 at
+every pixel and channel, drawn anew for every image and step from the guidance's own
+seeded generator. σ is therefore measured against the derivative of the per-element
+loss: for ``l2`` that derivative is 2·residual, so σ = 0.2 is as strong as a residual of
+0.1. ``noise`` picks ε's spatial structure (:mod:`textmesh4d.guidance.noise`): ``pixel``
+(independent per pixel and channel, the default), ``latent`` (drawn on a 4-channel grid
+at 1/8 of the render resolution, mixed to RGB by a fixed random 1×1 matrix and upsampled
+bilinearly, like score distillation's gradient decoded from a latent) or
+``low-frequency`` (the same at 1/32). It stands in for the noisy, spatially
+inconsistent gradient of score distillation; the loss value itself is unchanged.
 
 **Folder format** (what :meth:`from_folder` reads and :meth:`save` writes)::
 
@@ -54,6 +59,7 @@ from textmesh4d.config import param
 from textmesh4d.errors import ReferenceDataError, RenderError
 from textmesh4d.fileio import atomic_dir, write_json
 from textmesh4d.guidance.base import CameraProposal, Guidance, GuidanceInput, GuidanceOutput
+from textmesh4d.guidance.noise import NoiseKind, gradient_noise, mixing_matrix
 from textmesh4d.render.camera import Cameras
 
 CAMERAS_FILE = "cameras.json"
@@ -79,6 +85,10 @@ class ReferenceGuidanceConfig:
     noise_sigma: float = param(0.0, ge=0)
     """Scale σ of the Gaussian noise added to the gradient w.r.t. the rendered frames
     (module docstring); 0 turns it off."""
+    noise: NoiseKind = "pixel"
+    """Spatial structure of that noise, each with per-pixel std σ: ``pixel`` (independent
+    per pixel and channel), ``latent`` (4-channel grid at 1/8 of the resolution, 1×1
+    mixing, bilinear upsampling) or ``low-frequency`` (grid at 1/32)."""
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """RGB behind the object: RGBA targets are composited over it, and renders scored
     against these targets must use the same background."""
@@ -87,24 +97,35 @@ class ReferenceGuidanceConfig:
 
 
 class _GradientNoise(torch.autograd.Function):
-    """Identity forward; backward adds ``scale·ε``, ε ~ N(0,1) per element, to the gradient."""
+    """Identity forward; backward adds ``scale·ε`` to the gradient, ε of unit per-element std."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, scale: float, generator: torch.Generator) -> Tensor:
-        ctx.scale, ctx.generator = scale, generator
+    def forward(ctx, x: Tensor, scale: float, generator, kind: str, mixing) -> Tensor:
+        ctx.scale, ctx.generator, ctx.kind, ctx.mixing = scale, generator, kind, mixing
         return x.clone()
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        noise = torch.randn(
-            grad.shape, generator=ctx.generator, device=grad.device, dtype=grad.dtype
-        )
-        return grad + ctx.scale * noise, None, None
+        noise = gradient_noise(
+            tuple(grad.shape), ctx.kind, ctx.generator, ctx.mixing,
+            dtype=grad.dtype, device=grad.device,
+        )  # fmt: skip
+        return grad + ctx.scale * noise, None, None, None, None
 
 
-def add_gradient_noise(x: Tensor, scale: float, generator: torch.Generator) -> Tensor:
-    """``x`` unchanged in value; its gradient gets ``scale·N(0,1)`` per element (``generator``'s draws)."""
-    return _GradientNoise.apply(x, float(scale), generator)
+def add_gradient_noise(
+    x: Tensor,
+    scale: float,
+    generator: torch.Generator,
+    kind: str = "pixel",
+    mixing: Tensor | None = None,
+) -> Tensor:
+    """``x`` unchanged in value; its gradient gets ``scale·ε`` (``generator``'s draws).
+
+    ε per :func:`textmesh4d.guidance.noise.gradient_noise`: ``pixel`` is N(0,1) per
+    element; ``latent`` and ``low-frequency`` need ``x: (..., H, W, 3)`` and ``mixing``.
+    """
+    return _GradientNoise.apply(x, float(scale), generator, kind, mixing)
 
 
 class ReferenceGuidance(Guidance):
@@ -317,8 +338,10 @@ class ReferenceGuidance(Guidance):
         # d loss / d (per-element loss): 1/B for "sum", 1/(number of elements) for "mean"
         norm = 1.0 / (b if cfg.reduction == "sum" else frames.numel())
         if cfg.noise_sigma > 0:
+            # the fixed 1×1 latent-to-RGB mixing comes from the seed alone, not the generator
+            mixing = None if cfg.noise == "pixel" else mixing_matrix(cfg.seed)
             frames = add_gradient_noise(
-                frames, cfg.noise_sigma * norm, self._generator(frames.device)
+                frames, cfg.noise_sigma * norm, self._generator(frames.device), cfg.noise, mixing
             )
         diff = frames - target
         rgb = (diff.abs() if cfg.loss == "l1" else diff * diff).sum() * norm
@@ -342,6 +365,7 @@ class ReferenceGuidance(Guidance):
             "resolution": list(self.resolution),
             "loss": self.config.loss,
             "noise_sigma": self.config.noise_sigma,
+            "noise": self.config.noise,
         }
 
     # ------------------------------------------------------------------ helpers
