@@ -133,6 +133,12 @@ def view(
             typer.echo("stopped")
 
 
+# --- rig (export; Dem Bones is imported only when it runs) ---
+from textmesh4d.export.rig_cli import rig_command  # noqa: E402
+
+app.command("rig")(rig_command)
+
+
 # --- demo, fit (dynamic) ---
 
 # Options shared by the demo and fit jobs.

@@ -60,7 +60,8 @@ class ExportSettings:
     """What a job writes besides its config and metrics."""
 
     formats: tuple[str, ...] = ("glb", "usd", "mp4", "gif", "png")
-    """Export formats (see :mod:`textmesh4d.export`): glb, usd, obj, mp4, gif, png."""
+    """Export formats (see :mod:`textmesh4d.export`): glb, usd, obj, mp4, gif, png, and the
+    rigs glb-skinned, usd-skel (skinning decomposition with the default RigConfig)."""
     fps: float = param(12.0, gt=0)
     """Playback rate of the animation, frames per second."""
     preview_loops: int = param(3, ge=1)
@@ -274,12 +275,13 @@ def _export(
     """Write the animation (and previews); OBJ frames alone when the exporters cannot load."""
     try:
         from textmesh4d.export import MeshSequence, PreviewConfig, write_all
+        from textmesh4d.export.convert import RIG_FORMATS
     except ImportError as exc:  # a broken optional dependency (e.g. usd-core) must not lose the fit
         warnings.warn(f"exporters unavailable ({exc}); writing OBJ frames only", stacklevel=2)
         return {"obj": _write_obj_frames(run, mesh, frames, force)}
     sequence = MeshSequence(mesh, frames, fps=settings.fps)
     preview = PreviewConfig(resolution=settings.preview_resolution, progress=progress)
-    assets = [f for f in settings.formats if f in ("glb", "usd", "obj", "png")]
+    assets = [f for f in settings.formats if f in ("glb", "usd", "obj", "png", *RIG_FORMATS)]
     videos = [f for f in settings.formats if f in ("mp4", "gif")]
     try:
         outputs = write_all(

@@ -44,8 +44,9 @@ from tqdm.auto import tqdm
 from textmesh4d.config import apply_overrides, load_config, param, to_dict, validate
 from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
 from textmesh4d.errors import ConfigError, TextMesh4DError
-from textmesh4d.export.convert import FORMATS
+from textmesh4d.export.convert import FORMATS, KNOWN_FORMATS
 from textmesh4d.export.preview import PreviewConfig
+from textmesh4d.export.rig import RigConfig
 from textmesh4d.fileio import write_with
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
@@ -71,17 +72,21 @@ class ExportConfig:
     """What the run writes at the end."""
 
     formats: tuple[str, ...] = FORMATS
-    """Export formats (glb, usd, obj, mp4, gif, png)."""
+    """Export formats (glb, usd, obj, mp4, gif, png; the rigs glb-skinned and usd-skel only
+    when listed)."""
     fps: float = param(24.0, gt=0)
     """Playback rate of the animation."""
     preview: PreviewConfig = field(default_factory=PreviewConfig)
     """Rendering of the video and contact-sheet exports."""
+    rig: RigConfig = field(default_factory=RigConfig)
+    """Skinning decomposition of the glb-skinned and usd-skel exports."""
 
     def check(self) -> None:
-        unknown = [f for f in self.formats if f not in FORMATS]
+        unknown = [f for f in self.formats if f not in KNOWN_FORMATS]
         if unknown:
             raise ConfigError(
-                f"export.formats: unknown format {unknown[0]!r} (known: {', '.join(FORMATS)})"
+                f"export.formats: unknown format {unknown[0]!r} "
+                f"(known: {', '.join(KNOWN_FORMATS)})"
             )
 
 
@@ -586,6 +591,7 @@ class _Run:
             formats=self.config.export.formats,
             force=True,
             preview=self.config.export.preview,
+            rig=self.config.export.rig,
         )
         self.exports = paths
         return paths

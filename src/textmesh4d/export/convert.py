@@ -8,7 +8,13 @@ format             path                                        read back
 ``obj``            folder ``<stem>_obj/`` of frame_0000.obj …  yes (any folder of .obj)
 ``mp4``, ``gif``   ``<stem>.mp4``, ``<stem>.gif``              no (previews)
 ``png``            ``<stem>_sheet.png`` (contact sheet)        no (preview)
+``glb-skinned``    ``<stem>_skinned.glb`` (a rig: skin, bones)  no (an approximation)
+``usd-skel``       ``<stem>_skel.usd`` (a rig: UsdSkel)         no (an approximation)
 =================  ==========================================  ===========================
+
+The two rig formats (:mod:`.rig`) share one skinning decomposition, whose sizes and
+errors go to ``<stem>_rig.json``; they are not in :data:`FORMATS`, so only a caller that
+names them writes them.
 """
 
 from __future__ import annotations
@@ -24,11 +30,16 @@ from textmesh4d.export.sequence import MeshSequence
 from textmesh4d.export.usd import USD_SUFFIXES, read_usd, texture_path, write_usd
 from textmesh4d.fileio import check_writable
 
-if TYPE_CHECKING:  # the renderer loads only when a preview is written
+if TYPE_CHECKING:  # the renderer loads only when a preview is written, Dem Bones for a rig
     from textmesh4d.export.preview import PreviewConfig
+    from textmesh4d.export.rig import RigConfig
 
 FORMATS = ("glb", "usd", "obj", "mp4", "gif", "png")
-"""Every format :func:`write_all` knows, in the order it writes them."""
+"""The formats :func:`write_all` writes by default, in the order it writes them."""
+RIG_FORMATS = ("glb-skinned", "usd-skel")
+"""The rig exports (skinning decomposition, :mod:`.rig`): written only when named."""
+KNOWN_FORMATS = FORMATS + RIG_FORMATS
+"""Every format :func:`write_all` knows."""
 READABLE = "a .glb file, a .usd/.usdc/.usda file or a folder of .obj frames"
 
 
@@ -41,9 +52,11 @@ def output_path(folder: Path, fmt: str, stem: str) -> Path:
         "mp4": ".mp4",
         "gif": ".gif",
         "png": "_sheet.png",
+        "glb-skinned": "_skinned.glb",
+        "usd-skel": "_skel.usd",
     }
     if fmt not in names:
-        raise ExportError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
+        raise ExportError(f"unknown export format {fmt!r}; choose from {', '.join(KNOWN_FORMATS)}")
     return folder / f"{stem}{names[fmt]}"
 
 
@@ -109,23 +122,28 @@ def write_all(
     force: bool = False,
     stem: str = "animation",
     preview: PreviewConfig | None = None,
+    rig: RigConfig | None = None,
 ) -> dict[str, Path]:
     """Write ``sequence`` into ``folder`` in each of ``formats`` (see the module table).
 
     Every output is checked before anything is written, so an existing file without
     ``force`` fails fast and leaves the folder as it was. The MP4 and GIF share one
-    rendering pass; ``preview`` sets how previews are rendered. Returns {format: path}.
+    rendering pass; ``preview`` sets how previews are rendered; ``rig`` how the rig formats
+    decompose the motion (one decomposition for both). Returns {format: path}.
     """
     from textmesh4d.export.preview import write_contact_sheet, write_videos
 
     folder = Path(folder)
-    unknown = [f for f in formats if f not in FORMATS]
+    unknown = [f for f in formats if f not in KNOWN_FORMATS]
     if unknown:
-        raise ExportError(f"unknown export format {unknown[0]!r}; choose from {', '.join(FORMATS)}")
-    paths = {fmt: output_path(folder, fmt, stem) for fmt in FORMATS if fmt in formats}
-    side_files = (
-        [texture_path(paths["usd"])] if "usd" in paths and sequence.mesh.texture is not None else []
-    )
+        raise ExportError(
+            f"unknown export format {unknown[0]!r}; choose from {', '.join(KNOWN_FORMATS)}"
+        )
+    paths = {fmt: output_path(folder, fmt, stem) for fmt in KNOWN_FORMATS if fmt in formats}
+    textured = sequence.mesh.texture is not None
+    side_files = [texture_path(paths[f]) for f in ("usd", "usd-skel") if f in paths and textured]
+    if any(f in paths for f in RIG_FORMATS):
+        side_files.append(folder / f"{stem}_rig.json")
     for path in [*paths.values(), *side_files]:
         check_writable(path, force)
     folder.mkdir(parents=True, exist_ok=True)
@@ -138,4 +156,31 @@ def write_all(
     videos = [paths[f] for f in ("mp4", "gif") if f in paths]
     if videos:
         write_videos(sequence, videos, config=preview, force=force)
+    rigged = {f: paths[f] for f in RIG_FORMATS if f in paths}
+    if rigged:
+        write_rigs(sequence, rigged, rig, folder / f"{stem}_rig.json", force=force)
     return paths
+
+
+def write_rigs(
+    sequence: MeshSequence,
+    paths: dict[str, Path],
+    config: RigConfig | None,
+    summary: Path,
+    *,
+    force: bool = False,
+):
+    """Decompose ``sequence`` once and write it in each rig format of ``paths``
+    (``glb-skinned``, ``usd-skel``) and its summary JSON at ``summary``; returns the rig."""
+    from textmesh4d.export.gltf_skin import write_skinned_glb
+    from textmesh4d.export.rig import rig_sequence, write_rig_json
+    from textmesh4d.export.usd_skel import write_usd_skel
+
+    for path in [*paths.values(), summary]:
+        check_writable(path, force)
+    rig = rig_sequence(sequence, config)
+    writers = {"glb-skinned": write_skinned_glb, "usd-skel": write_usd_skel}
+    for fmt, path in paths.items():
+        writers[fmt](sequence, rig, path, force=force)
+    write_rig_json(rig, summary, {f: p.name for f, p in paths.items()})
+    return rig
