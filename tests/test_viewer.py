@@ -136,6 +136,62 @@ def test_page_plays_the_glb_in_headless_chromium(tmp_path):
     assert (tmp_path / "frame_4.png").is_file()
 
 
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    from textmesh4d.export.gltf_skin import write_skinned_glb
+    from textmesh4d.export.rig import RigConfig, rig_sequence
+
+    seq = waving_flag(8)
+    rig = rig_sequence(seq, RigConfig(bones=4, iterations=10, threads=1))
+    glb = write_skinned_glb(seq, rig, tmp_path / "flag_skinned.glb")
+    problems: list[str] = []
+    with serve(glb) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 480, "height": 360})
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(str(e)))
+            page.goto(server.url)
+            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
+            assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text(
+                "#status"
+            )
+            assert page.evaluate("viewer.skinned") is True
+            assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
+            assert page.evaluate("viewer.bones") == rig.num_bones + 1  # and the root joint
+            assert page.is_enabled("#bones") and not page.is_checked("#bones")
+            page.click("#play")  # pause the playback
+
+            def shot() -> np.ndarray:
+                page.wait_for_timeout(100)
+                data = page.locator("#view canvas").screenshot()
+                return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), float)
+
+            page.fill("#frame", "0")
+            first = shot()
+            page.fill("#frame", "4")
+            middle = shot()
+            assert page.inner_text("#counter") == "frame 5 / 8"
+            page.fill("#frame", "0")
+            again = shot()
+            page.check("#bones")
+            bones = shot()
+        finally:
+            browser.close()
+    assert problems == []
+    background = np.array([0xD8, 0xD8, 0xD8], float)
+    assert (np.abs(first - background).sum(-1) > 30).mean() > 0.05  # the mesh is in the picture
+    changed = (np.abs(middle - first).sum(-1) > 30).mean()
+    assert changed > 0.02  # the bones move the skin between keyframes
+    assert (np.abs(again - first).sum(-1) > 30).mean() < 0.1 * changed  # and frame 0 comes back
+    assert (np.abs(bones - first).sum(-1) > 30).mean() > 0.001  # the skeleton's lines show
+
+
 def test_view_command_serves_until_stopped(tmp_path):
     import os
     import signal

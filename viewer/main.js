@@ -1,5 +1,6 @@
-// textmesh4d viewer: loads an animated GLB (one morph target per frame, a weights
-// animation) and plays it. Controls: play/pause, frame slider, orbit, wireframe toggle.
+// textmesh4d viewer: loads an animated GLB (one morph target per frame and a weights
+// animation, or a skinned mesh with a joint animation: `textmesh4d rig`) and plays it.
+// Controls: play/pause, frame slider, orbit, wireframe toggle, bones toggle (skins only).
 // The page is served by `textmesh4d view`; `files.json` names the GLB to open, and
 // `?file=NAME` picks another one in the served folder.
 import * as THREE from "three";
@@ -13,6 +14,7 @@ const ui = {
   frame: document.getElementById("frame"),
   counter: document.getElementById("counter"),
   wireframe: document.getElementById("wireframe"),
+  bones: document.getElementById("bones"),
 };
 
 const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
@@ -29,7 +31,10 @@ scene.add(camera);
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.enableDamping = true;
 
-const state = { mixer: null, action: null, frames: 1, fps: 24, playing: false, timer: new THREE.Timer() };
+const state = {
+  mixer: null, action: null, frames: 1, fps: 24, playing: false, timer: new THREE.Timer(),
+  skinned: false, skeleton: null,
+};
 
 function resize() {
   const { clientWidth: w, clientHeight: h } = ui.view;
@@ -65,14 +70,34 @@ function setFrame(i) {
   showFrame();
 }
 
+function skinnedBox(root) {
+  // a skinned mesh's box at every keyframe: the bones posed by the mixer at each frame
+  const box = new THREE.Box3();
+  for (let i = 0; i < state.frames; i++) {
+    if (state.action) {
+      state.action.time = i / state.fps;
+      state.mixer.update(0);
+    }
+    root.updateMatrixWorld(true);
+    root.traverse((obj) => {
+      if (!obj.isSkinnedMesh) return;
+      obj.skeleton.update();
+      obj.computeBoundingBox(); // applies the bone transforms, in the mesh's space
+      box.union(obj.boundingBox.clone().applyMatrix4(obj.matrixWorld));
+    });
+  }
+  if (state.action) state.action.time = 0, state.mixer.update(0);
+  return box;
+}
+
 function frameCamera(root) {
   // the bounding box of every frame in world space (three's own box adds up all morph
   // deltas, which overestimates it), so the mesh stays in view while it moves
-  const box = new THREE.Box3();
+  const box = state.skinned ? skinnedBox(root) : new THREE.Box3();
   const p = new THREE.Vector3();
   root.updateMatrixWorld(true);
   root.traverse((obj) => {
-    if (!obj.isMesh) return;
+    if (!obj.isMesh || obj.isSkinnedMesh) return;
     const base = obj.geometry.attributes.position;
     const targets = obj.geometry.morphAttributes.position ?? [];
     const relative = obj.geometry.morphTargetsRelative;
@@ -106,10 +131,22 @@ async function load() {
   let morphCount = 0;
   gltf.scene.traverse((obj) => {
     if (obj.isMesh && obj.morphTargetInfluences) morphCount = Math.max(morphCount, obj.morphTargetInfluences.length);
+    if (obj.isSkinnedMesh) {
+      state.skinned = true;
+      obj.frustumCulled = false; // the bones move it out of its rest-pose bounds
+    }
   });
   const clip = gltf.animations[0] ?? null;
   const fps = gltf.parser.json.meshes?.[0]?.extras?.textmesh4d?.fps;
-  state.frames = Math.max(1, morphCount);
+  // a skin's frames are its keyframes; a morph-target animation has one target per frame
+  const keyframes = clip ? Math.max(...clip.tracks.map((t) => t.times.length)) : 1;
+  state.frames = Math.max(1, state.skinned ? keyframes : morphCount);
+  if (state.skinned) {
+    state.skeleton = new THREE.SkeletonHelper(gltf.scene);
+    state.skeleton.visible = ui.bones.checked;
+    scene.add(state.skeleton);
+  }
+  ui.bones.disabled = !state.skinned;
   state.fps = fps ?? (clip && clip.duration > 0 && state.frames > 1 ? (state.frames - 1) / clip.duration : 24);
   if (clip) {
     state.mixer = new THREE.AnimationMixer(gltf.scene);
@@ -127,6 +164,9 @@ async function load() {
 
 ui.play.addEventListener("click", () => setPlaying(!state.playing));
 ui.frame.addEventListener("input", () => setFrame(Number(ui.frame.value)));
+ui.bones.addEventListener("change", () => {
+  if (state.skeleton) state.skeleton.visible = ui.bones.checked;
+});
 ui.wireframe.addEventListener("change", () => {
   scene.traverse((obj) => {
     if (obj.isMesh) for (const m of [obj.material].flat()) m.wireframe = ui.wireframe.checked;
@@ -147,7 +187,12 @@ function tick() {
 resize();
 renderer.setAnimationLoop(tick);
 // For scripted use (the end-to-end test): the frame count, the rate and a frame setter.
-window.viewer = { setFrame, setPlaying, get frames() { return state.frames; }, get fps() { return state.fps; } };
+window.viewer = {
+  setFrame, setPlaying,
+  get frames() { return state.frames; }, get fps() { return state.fps; },
+  get skinned() { return state.skinned; },
+  get bones() { return state.skeleton ? state.skeleton.bones.length : 0; },
+};
 load().then(
   () => { document.body.dataset.state = "ready"; },
   (err) => {
