@@ -169,8 +169,11 @@ def test_skinned_glb_reproduces_the_rig_at_every_keyframe(tmp_path, influences):
         *(torch.from_numpy(back[k]) for k in ("rest", "weights", "rotations", "translations"))
     ).numpy()
     assert np.abs(skinned - world(rig, seq)).max() < 1e-5
-    # UVs, texture and colors as the morph-target reader sees them (the rest pose)
+    # read_glb (and so convert, and rig itself) skins it at every keyframe; UVs, texture
+    # and colors come back as the morph-target GLB's do
     base = read_glb(path)
+    assert base.num_frames == 5 and base.fps == 12.0
+    assert np.abs(base.frames.numpy() - world(rig, seq)).max() < 1e-5
     m = seq.mesh
     assert torch.allclose(base.mesh.uvs[base.mesh.uv_faces], m.uvs[m.uv_faces], atol=1e-6)
     assert torch.equal(base.mesh.texture, torch.round(m.texture * 255) / 255)

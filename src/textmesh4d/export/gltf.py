@@ -430,11 +430,18 @@ def read_glb(path: str | Path) -> MeshSequence:
     Frames are the keyframes of the first animation's ``weights`` channel on the mesh's
     node (any weights, not only one-hot), else one frame per morph target, else the base
     mesh alone. Vertices split at UV seams are welded back through ``_CANONICAL_INDEX``
-    when the file has it (files from :func:`write_glb` do).
+    when the file has it (files from :func:`write_glb` do). A skinned mesh without morph
+    targets (``textmesh4d rig``'s GLBs) is skinned at each keyframe of its animation
+    (:func:`~textmesh4d.export.gltf_skin.skinned_sequence`).
     """
     path = Path(path)
     try:
-        return _read_glb(path)
+        sequence = _read_glb(path)
+        if sequence.num_frames == 1:
+            from textmesh4d.export.gltf_skin import skinned_sequence
+
+            sequence = skinned_sequence(path, sequence)
+        return sequence
     except (KeyError, IndexError, TypeError, ValueError) as exc:
         # a JSON that names missing entries, or data shorter than its accessors
         raise ExportError(f"{path}: malformed glTF ({type(exc).__name__}: {exc})") from None

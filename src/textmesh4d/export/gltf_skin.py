@@ -28,6 +28,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from textmesh4d.errors import ExportError
 from textmesh4d.export.gltf import (
@@ -43,6 +44,7 @@ from textmesh4d.export.gltf import (
 from textmesh4d.export.rig import Rig
 from textmesh4d.export.sequence import MeshSequence
 from textmesh4d.fileio import check_writable
+from textmesh4d.geometry.skinning import linear_blend_skinning
 
 _UBYTE, _USHORT = 5121, 5123
 
@@ -298,3 +300,18 @@ def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
         "times": times,
         "fps": float(fps) if fps else 24.0,
     }
+
+
+def skinned_sequence(path: Path, rest: MeshSequence) -> MeshSequence:
+    """``rest`` (the one-frame reading of the GLB at ``path``) with the frames its skin
+    gives at each keyframe; ``rest`` itself when the file has no animated skin."""
+    glb = _Glb(Path(path))
+    if not any("skin" in n for n in glb.doc.get("nodes", [])) or not glb.doc.get("animations"):
+        return rest
+    skin = read_skinned_glb(path)
+    if len(skin["rest"]) != rest.num_vertices:
+        raise ExportError(f"{path}: the skinned mesh is not the file's first mesh")
+    frames = linear_blend_skinning(
+        *(torch.from_numpy(skin[k]) for k in ("rest", "weights", "rotations", "translations"))
+    )
+    return MeshSequence(rest.mesh, frames.float(), skin["fps"])
