@@ -294,16 +294,18 @@ def _mvdream_get_camera(elevation, azimuth):
 
 
 def test_mvdream_camera_matches_get_camera():
-    # elevation 0, azimuth 0: identity rotation at (0,0,1), then y/z flipped
+    # elevation 0, azimuth 0 (our front, +Z): threestudio's front camera on +X of its z-up
+    # world, looking down -X with right = +Y and up = +Z
     front = mvdream_camera(Cameras.orbit(0.0, 0.0, 3.0).c2w)[0]
     assert torch.allclose(
-        front, torch.tensor([1.0, 0, 0, 0, 0, 0, -1, -1, 0, 1, 0, 0, 0, 0, 0, 1]), atol=1e-6
+        front, torch.tensor([0.0, 0, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 1]), atol=1e-6
     )
     for elevation, azimuth in [(15.0, 0.0), (15.0, 90.0), (30.0, -135.0), (5.0, 200.0)]:
         cameras = Cameras.orbit(elevation, azimuth, 2.5)
         before = cameras.c2w.clone()
         ours = mvdream_camera(cameras.c2w)[0].double().numpy()
-        assert np.allclose(ours, _mvdream_get_camera(elevation, azimuth), atol=1e-6)
+        # our azimuth a is MVDream's get_camera azimuth a + 90
+        assert np.allclose(ours, _mvdream_get_camera(elevation, azimuth + 90.0), atol=1e-6)
         assert torch.equal(cameras.c2w, before)  # the caller's matrix is not normalized in place
 
 

@@ -14,9 +14,12 @@ The published checkpoint ``sd-v2.1-base-4view.pt`` keeps the original ldm key la
 the mapping). The VAE, text encoder (HF CLIPTextModel, 23 layers) and noise schedule come
 from Stable Diffusion 2.1 base, as in MVDream's threestudio guidance.
 
-The camera input is MVDream's ``get_camera`` matrix: our OpenGL y-up c2w (the same
-matrix MVDream builds before its conversion) left-multiplied by ``flip_yz`` into the
-z-up Blender world, translation scaled to unit length, flattened row-major to 16 values.
+The camera input is the matrix MVDream-threestudio feeds the UNet: our OpenGL y-up c2w
+rotated into threestudio's z-up world (our (x, y, z) → (z, x, y)), translation scaled to
+unit length, flattened row-major to 16 values. Our azimuth a is therefore MVDream's
+``get_camera`` azimuth a + 90°: our front camera (azimuth 0, on +Z) is MVDream's
+azimuth-90 camera, where MVDream-threestudio puts threestudio's (and so Stable
+Diffusion's view-dependent prompts') front view.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from torch import Tensor
 
 from textmesh4d.config import param
 from textmesh4d.errors import ConfigError, ModelNotAvailableError
+from textmesh4d.guidance.attention import MathAttnProcessor, math_attention
 from textmesh4d.guidance.base import CameraProposal, GuidanceInput, GuidanceOutput
 from textmesh4d.guidance.loading import ModelLoadingConfig, flat_loading_keys
 from textmesh4d.guidance.models import load_diffusion_components, resolve_file, resolve_folder
@@ -42,7 +46,6 @@ from textmesh4d.guidance.score_distillation import (
     LatentScoreDistillation,
     TimestepSchedule,
     VaeEncodeConfig,
-    distillation_step,
     predict_x0,
     resize_images,
     sds_gradient,
@@ -53,18 +56,26 @@ from textmesh4d.guidance.score_distillation import (
 from textmesh4d.guidance.sds import DEFAULT_SD_MODEL, check_frames, flatten_frames
 from textmesh4d.render.camera import Cameras
 
-#: MVDream's conversion of a y-up OpenGL world into the z-up Blender world (left-multiplied).
-FLIP_YZ = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+#: Our +Y-up world (front on +Z) into threestudio's +Z-up world (front on +X), left-multiplied:
+#: (x, y, z) → (z, x, y). MVDream's own ``get_camera`` (blender_coord) maps its y-up world
+#: by (x, y, z) → (x, −z, y) instead, which puts its azimuth a at threestudio's a − 90°.
+TO_MVDREAM_WORLD = (
+    (0.0, 0.0, 1.0, 0.0),
+    (1.0, 0.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0, 0.0),
+    (0.0, 0.0, 0.0, 1.0),
+)
 LDM_UNET_PREFIX = "model.diffusion_model."
 
 
 def mvdream_camera(c2w: Tensor) -> Tensor:
-    """MVDream's camera input (B, 16) of OpenGL y-up camera-to-world matrices (B, 4, 4).
+    """MVDream's camera input (B, 16) of our OpenGL y-up camera-to-world matrices (B, 4, 4).
 
-    flip_yz @ c2w, its translation divided by (‖t‖ + 1e-8), flattened row-major (bottom row
-    included). Does not modify ``c2w``.
+    TO_MVDREAM_WORLD @ c2w, its translation divided by (‖t‖ + 1e-8), flattened row-major
+    (bottom row included). Our orbit camera at (elevation e, azimuth a) gives MVDream's
+    ``get_camera`` vector at (e, a + 90°), threestudio's c2w at (e, a). Does not modify ``c2w``.
     """
-    m = torch.as_tensor(FLIP_YZ, dtype=c2w.dtype, device=c2w.device) @ c2w
+    m = torch.as_tensor(TO_MVDREAM_WORLD, dtype=c2w.dtype, device=c2w.device) @ c2w
     t = m[:, :3, 3]
     m = torch.cat([m[:, :3, :3], (t / (t.norm(dim=-1, keepdim=True) + 1e-8))[..., None]], -1)
     m = torch.cat([m, c2w.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(len(c2w), 1, 4)], 1)
@@ -76,11 +87,13 @@ class MultiViewAttnProcessor:
 
     Hidden states (B·V, N, C), views of one object contiguous, are attended to as (B, V·N, C)
     and split back; with ``encoder_hidden_states`` given (cross-attention) each view attends
-    on its own, as the standard processor does.
+    on its own, as the standard processor does. The kernel is torch's SDPA, or with ``math``
+    :func:`~textmesh4d.guidance.attention.math_attention` (the original code's numerics).
     """
 
-    def __init__(self, num_views: int = 4) -> None:
+    def __init__(self, num_views: int = 4, math: bool = False) -> None:
         self.num_views = num_views
+        self.math = math
 
     def __call__(
         self,
@@ -103,6 +116,12 @@ class MultiViewAttnProcessor:
         if encoder_hidden_states is not None and attn.norm_cross:
             context = attn.norm_encoder_hidden_states(context)
         q, k, v = attn.to_q(x), attn.to_k(context), attn.to_v(context)
+        if self.math:
+            out = math_attention(q, k, v, attn.heads, attn.scale)
+            out = attn.to_out[1](attn.to_out[0](out)).reshape(bv, n, -1)
+            return (
+                out + residual if attn.residual_connection else out
+            ) / attn.rescale_output_factor
         heads = attn.heads
         head_dim = k.shape[-1] // heads
         q, k, v = (y.reshape(y.shape[0], -1, heads, head_dim).transpose(1, 2) for y in (q, k, v))
@@ -117,9 +136,14 @@ class MultiViewAttnProcessor:
 
 
 def set_multiview_attention(unet: torch.nn.Module, num_views: int) -> None:
-    """Multi-view processors on every self-attention (attn1); the others are kept."""
+    """Multi-view processors on every self-attention (attn1); the others are kept.
+
+    Each keeps the kernel set before: :class:`MathAttnProcessor` layers get the math kernel.
+    """
     processors = {
-        name: MultiViewAttnProcessor(num_views) if name.endswith("attn1.processor") else processor
+        name: MultiViewAttnProcessor(num_views, isinstance(processor, MathAttnProcessor))
+        if name.endswith("attn1.processor")
+        else processor
         for name, processor in unet.attn_processors.items()
     }
     unet.set_attn_processor(processors)
@@ -218,7 +242,16 @@ def convert_ldm_unet(state_dict: dict[str, Tensor], config) -> dict[str, Tensor]
 
 
 def load_ldm_checkpoint(path) -> dict[str, Tensor]:
-    """The state dict of a torch checkpoint (memory-mapped when possible)."""
+    """The state dict of a torch or safetensors checkpoint (memory-mapped when possible)."""
+    if str(path).endswith(".safetensors"):
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path))
+        except Exception as exc:
+            raise ModelNotAvailableError(
+                f"cannot read checkpoint {path}: {str(exc).splitlines()[0]}"
+            ) from exc
     try:
         data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except RuntimeError:
@@ -411,14 +444,7 @@ class MVDreamSDS(LatentScoreDistillation):
         latents = self.encode(images)
         text, uncond = self.prompts.select(elevation, azimuth, latents.shape[0])
         camera = mvdream_camera(inputs.cameras.c2w.to(latents.device, torch.float32))
-        step = distillation_step(
-            latents,
-            self.predictor(text, uncond, camera),
-            self.components,
-            self.distill,
-            inputs.progress,
-            self.generator,
-        )
+        step = self.step(latents, self.predictor(text, uncond, camera), inputs.progress)
         if self.config.recon_loss:
             grad = latents.detach() - self.reconstruct_x0(step)
             grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)

@@ -73,6 +73,9 @@ class AttentionBackend(enum.Enum):
     """torch's scaled_dot_product_attention (flash / memory-efficient kernels on CUDA)."""
     XFORMERS = "xformers"
     """xformers' memory-efficient attention (needs the xformers package)."""
+    MATH = "math"
+    """softmax(q·kᵀ·scale)·v in the original ldm code's order of operations (guidance/attention.py):
+    bit for bit with MVDream's own UNet on the CPU; slower, more memory."""
 
 
 class WeightSource(enum.Enum):
@@ -329,17 +332,27 @@ def resize_images(images: Tensor, size: tuple[int, int]) -> Tensor:
     return F.interpolate(images, size=size, mode="bilinear", align_corners=False)
 
 
+def _memory_format(x: Tensor) -> torch.memory_format:
+    """channels_last for a 4-D tensor (or view) whose channels vary fastest, else contiguous."""
+    if x.ndim == 4 and x.shape[1] > 1 and x.stride(1) < x.stride(3):
+        return torch.channels_last
+    return torch.contiguous_format
+
+
 def encode_images(
     vae: torch.nn.Module,
     images: Tensor,
     config: VaeEncodeConfig,
     generator: torch.Generator | None = None,
+    draw_noise: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
     """Latents (N,C,h,w) ×scaling_factor of images (N,3,H,W) in [0, 1], differentiable.
 
     Encodes in chunks of ``config.chunk_size``; with ``frames_with_grad = k`` only k randomly
     chosen images carry gradient; with ``checkpoint`` the encoder's activations are
-    recomputed in the backward pass. Returns float32 whatever the VAE's dtype.
+    recomputed in the backward pass. The posterior sample is mean + std·ε with
+    ε = ``draw_noise(mean)`` (N,C,h,w), by default N(0, 1) from ``generator``. Returns
+    float32 whatever the VAE's dtype.
     """
     n = images.shape[0]
     dtype = next(vae.parameters()).dtype
@@ -376,9 +389,16 @@ def encode_images(
                     mean, std = moments(x)
             for k, i in enumerate(ids.tolist()):
                 pieces[i] = (mean[k].float(), std[k].float())
-    mean = torch.stack([pieces[i][0] for i in range(n)])
-    std = torch.stack([pieces[i][1] for i in range(n)])
-    latents = mean + std * randn_like(mean, generator) if config.sample_posterior else mean
+            layout = _memory_format(mean)
+    # the latents keep the layout the VAE gave (channels_last for renders permuted from
+    # (N,H,W,3)), as one direct encode would: the UNet's CPU kernels round per layout
+    mean = torch.stack([pieces[i][0] for i in range(n)]).contiguous(memory_format=layout)
+    std = torch.stack([pieces[i][1] for i in range(n)]).contiguous(memory_format=layout)
+    if config.sample_posterior:
+        noise = draw_noise(mean) if draw_noise is not None else randn_like(mean, generator)
+        latents = mean + std * noise.to(mean)
+    else:
+        latents = mean
     return latents * scale
 
 
@@ -392,6 +412,10 @@ def set_attention_backend(unet: torch.nn.Module, backend: AttentionBackend) -> N
                 "attention=xformers needs the xformers package (pip install xformers)"
             ) from None
         unet.enable_xformers_memory_efficient_attention()
+    elif backend is AttentionBackend.MATH:
+        from textmesh4d.guidance.attention import MathAttnProcessor
+
+        unet.set_attn_processor(MathAttnProcessor())
     else:
         from diffusers.models.attention_processor import AttnProcessor2_0
 
@@ -453,20 +477,30 @@ def distillation_step(
     config: DistillationConfig,
     progress: float,
     generator: torch.Generator | None = None,
+    *,
+    t: Tensor | None = None,
+    noise: Tensor | None = None,
 ) -> DistillationStep:
-    """Noise ``latents`` (B,...), query ``predict`` on [x_t, x_t] without gradient, apply CFG."""
+    """Noise ``latents`` (B,...), query ``predict`` on [x_t, x_t] without gradient, apply CFG.
+
+    ``t`` (B,) long and ``noise`` ε (B,...) are drawn from ``generator`` (t first) unless given.
+    """
     b = latents.shape[0]
-    t = sample_timesteps(
-        config.timesteps,
-        progress,
-        b,
-        components.num_train_timesteps,
-        shared=config.shared_timestep,
-        generator=generator,
-        device=latents.device,
-    )
+    if t is None:
+        t = sample_timesteps(
+            config.timesteps,
+            progress,
+            b,
+            components.num_train_timesteps,
+            shared=config.shared_timestep,
+            generator=generator,
+            device=latents.device,
+        )
+    t = t.to(latents.device)
     alpha_bar = components.alphas_cumprod.to(latents.device, torch.float32)[t]
-    noise = randn_like(latents.detach(), generator)
+    if noise is None:
+        noise = randn_like(latents.detach(), generator)
+    noise = noise.to(latents.device, latents.dtype)
     with torch.no_grad():
         noisy = noise_latents(latents.detach(), noise, alpha_bar)
         out = predict(torch.cat([noisy, noisy]), torch.cat([t, t])).float()
@@ -542,7 +576,41 @@ class LatentScoreDistillation(Guidance):
 
     def encode(self, images: Tensor) -> Tensor:
         """Latents (N,4,h,w) float32 of images (N,3,h·f,w·f) in [0, 1]."""
-        return encode_images(self.components.vae, images, self.vae_config, self.generator)
+        return encode_images(
+            self.components.vae,
+            images,
+            self.vae_config,
+            self.generator,
+            draw_noise=self.draw_posterior_noise,
+        )
+
+    # The two draw_* methods are where a step's randomness comes from. They are the test
+    # seam: a test overrides them on an instance to force given values (the public
+    # implementations' stored t, ε and VAE posterior noise in tests/test_guidance_parity.py).
+    def draw_posterior_noise(self, mean: Tensor) -> Tensor:
+        """ε (N,C,h,w) of the VAE posterior sample mean + std·ε: N(0, 1) from the generator."""
+        return randn_like(mean, self.generator)
+
+    def draw_timesteps_and_noise(self, latents: Tensor, progress: float) -> tuple[Tensor, Tensor]:
+        """t (B,) long and ε shaped as ``latents`` (B,...) for one step, t drawn first."""
+        t = sample_timesteps(
+            self.distill.timesteps,
+            progress,
+            latents.shape[0],
+            self.components.num_train_timesteps,
+            shared=self.distill.shared_timestep,
+            generator=self.generator,
+            device=latents.device,
+        )
+        return t, randn_like(latents.detach(), self.generator)
+
+    def step(self, latents: Tensor, predict: Predictor, progress: float) -> DistillationStep:
+        """:func:`distillation_step` of ``latents`` (B,...) with t and ε from
+        :meth:`draw_timesteps_and_noise`."""
+        t, noise = self.draw_timesteps_and_noise(latents, progress)
+        return distillation_step(
+            latents, predict, self.components, self.distill, progress, t=t, noise=noise
+        )
 
     def describe(self) -> dict:
         return {

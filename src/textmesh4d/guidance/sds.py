@@ -26,7 +26,6 @@ from textmesh4d.guidance.score_distillation import (
     DistillationConfig,
     LatentScoreDistillation,
     VaeEncodeConfig,
-    distillation_step,
     resize_images,
     sds_gradient,
     set_attention_backend,
@@ -110,14 +109,7 @@ class StableDiffusionSDS(LatentScoreDistillation):
         images = resize_images(frames.permute(0, 3, 1, 2), (self.resolution, self.resolution))
         latents = self.encode(images)
         text, uncond = self.prompts.select(elevation, azimuth, latents.shape[0])
-        step = distillation_step(
-            latents,
-            self.predictor(text, uncond),
-            self.components,
-            self.distill,
-            inputs.progress,
-            self.generator,
-        )
+        step = self.step(latents, self.predictor(text, uncond), inputs.progress)
         grad = sds_gradient(step.eps, step.noise, step.weight, self.distill.grad_clip)
         loss = surrogate_loss(latents, grad)
         return GuidanceOutput(loss, step_logs(step, grad, loss_sds=loss.detach()))

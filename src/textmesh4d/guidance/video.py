@@ -27,7 +27,6 @@ from textmesh4d.guidance.score_distillation import (
     DistillationConfig,
     LatentScoreDistillation,
     VaeEncodeConfig,
-    distillation_step,
     resize_images,
     sds_gradient,
     set_attention_backend,
@@ -101,9 +100,7 @@ class VideoSDS(LatentScoreDistillation):
         def predict(noisy: Tensor, t: Tensor) -> Tensor:
             return unet(noisy.to(dtype), t, encoder_hidden_states=context).sample
 
-        step = distillation_step(
-            latents, predict, self.components, self.distill, inputs.progress, self.generator
-        )
+        step = self.step(latents, predict, inputs.progress)
         grad = sds_gradient(step.eps, step.noise, step.weight, self.distill.grad_clip)
         loss = surrogate_loss(latents, grad)
         return GuidanceOutput(loss, step_logs(step, grad, loss_sds_video=loss.detach()))

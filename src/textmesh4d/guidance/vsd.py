@@ -43,7 +43,6 @@ from textmesh4d.guidance.score_distillation import (
     TimestepSchedule,
     VaeEncodeConfig,
     combine_cfg,
-    distillation_step,
     freeze,
     noise_latents,
     per_item,
@@ -223,9 +222,7 @@ class VSD(LatentScoreDistillation):
         def predict(noisy: Tensor, t: Tensor) -> Tensor:
             return unet(noisy.to(dtype), t, encoder_hidden_states=context).sample
 
-        step = distillation_step(
-            latents, predict, self.components, self.distill, inputs.progress, self.generator
-        )
+        step = self.step(latents, predict, inputs.progress)
         length = inputs.frames.shape[1]
         camera = (
             inputs.cameras.c2w.to(latents.device, torch.float32)
