@@ -355,6 +355,7 @@ def _shape_text(shapes: dict) -> str:
 
 
 def print_table(rows: list[dict], total: float) -> None:
+    """The rows as a Markdown table, then the projected total."""
     print(
         "| phase | device | dtype | set-up | step | peak memory | steps in paper | projected | shapes |"
     )
@@ -459,36 +460,46 @@ def main() -> int:
             done = f"failed: {row['error']}"
         print(f"{phase}: {done}", file=sys.stderr, flush=True)
         rows.append(row)
+        if args.json:
+            _write_json(args, phases, rows, steps)
     ok = {r["phase"]: r for r in rows if "error" not in r}
-    total = sum(r["projected_seconds"] for r in ok.values())
-    total += sum(ok[p]["setup_seconds"] for p in ("neus", "dynamic") if p in ok)
-    print_table(rows, total)
-    if args.json:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-        from textmesh4d.fileio import write_json
-
-        write_json(
-            args.json,
-            {
-                "command": " ".join([Path(sys.executable).name, *sys.argv]),
-                "preset": args.preset,
-                "device": args.device,
-                "steps": args.steps,
-                "warmup": args.warmup,
-                "overrides": args.set,
-                "memory_limit_gib": args.memory_limit_gib
-                if not args.device.startswith("cuda")
-                else None,
-                "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
-                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                "rows": rows,
-                "paper_steps": steps,
-                "projected_total_seconds": total,
-                "complete": len(ok) == len(phases) == len(PHASES),
-                "paper_hours": PAPER_HOURS,
-            },
-        )
+    print_table(rows, _total(ok))
     return 0 if len(ok) == len(rows) else 1
+
+
+def _total(ok: dict[str, dict]) -> float:
+    """Projected seconds of a full run from the phases that finished: their steps, plus the
+    set-up of the static priors (neus) and of the video prior (dynamic)."""
+    total = sum(r["projected_seconds"] for r in ok.values())
+    return total + sum(ok[p]["setup_seconds"] for p in ("neus", "dynamic") if p in ok)
+
+
+def _write_json(args, phases: list[str], rows: list[dict], steps: dict[str, int]) -> None:
+    """The rows so far and the projection, atomically (written after every phase)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from textmesh4d.fileio import write_json
+
+    ok = {r["phase"]: r for r in rows if "error" not in r}
+    cuda = args.device.startswith("cuda")
+    write_json(
+        args.json,
+        {
+            "command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "preset": args.preset,
+            "device": args.device,
+            "steps": args.steps,
+            "warmup": args.warmup,
+            "overrides": args.set,
+            "memory_limit_gib": None if cuda else args.memory_limit_gib,
+            "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "rows": rows,
+            "paper_steps": steps,
+            "projected_total_seconds": _total(ok),
+            "complete": len(ok) == len(phases) == len(PHASES),
+            "paper_hours": PAPER_HOURS,
+        },
+    )
 
 
 if __name__ == "__main__":
