@@ -5,7 +5,9 @@ The input is a demo run directory (``--run``, e.g. the output of
 frames of the built-in ``flag`` scene (12 frames). For each bone count it runs
 :func:`~textmesh4d.export.rig.rig_sequence` ``--repeat`` times and reports the fastest
 wall time (clustering, Dem Bones, pruning, evaluation), the bones kept, the RMSE and the
-maximum vertex error relative to the bounding-box diagonal.
+maximum vertex error relative to the bounding-box diagonal. It also reports the process's
+CPU time of that fastest run (all threads): with ``--threads 1`` on a busy machine it is
+closer to the run's own cost than the wall time.
 
     python benchmarks/rig.py                                  # the flag scene, 4-32 bones
     python benchmarks/rig.py --run out/flag --bones 16        # a demo's output
@@ -45,7 +47,7 @@ def main() -> None:
         scene = load_scene("flag", 12)
         sequence, source = MeshSequence(scene.mesh, scene.gt_frames), "flag scene (ground truth)"
     print(f"{source}: {sequence.num_frames} frames, {sequence.num_vertices} vertices")
-    print(f"{'bones':>5} {'kept':>5} {'seconds':>8} {'RMSE %':>8} {'max %':>8}")
+    print(f"{'bones':>5} {'kept':>5} {'seconds':>8} {'CPU s':>8} {'RMSE %':>8} {'max %':>8}")
     rows = []
     for bones in args.bones:
         config = RigConfig(
@@ -56,19 +58,22 @@ def main() -> None:
         )
         times, rig = [], None
         for _ in range(args.repeat):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             rig = rig_sequence(sequence, config)
-            times.append(time.perf_counter() - start)
+            times.append((time.perf_counter() - start, time.process_time() - cpu))
+        fastest = min(times)
         row = {
             "bones": bones,
             "kept": rig.num_bones,
-            "seconds": min(times),
+            "seconds": fastest[0],
+            "cpu_seconds": fastest[1],
             "rmse": rig.error.rmse,
             "max": rig.error.max,
         }
         rows.append(row)
         print(
-            f"{bones:>5} {rig.num_bones:>5} {row['seconds']:>8.2f} {100 * row['rmse']:>8.3f} "
+            f"{bones:>5} {rig.num_bones:>5} {row['seconds']:>8.2f} {row['cpu_seconds']:>8.2f} "
+            f"{100 * row['rmse']:>8.3f} "
             f"{100 * row['max']:>8.3f}"
         )
     if args.json:
@@ -82,6 +87,7 @@ def main() -> None:
             "repeat": args.repeat,
             "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(),
+            "load_average": os.getloadavg(),
             "rows": rows,
         }
         args.json.write_text(json.dumps(info, indent=2) + "\n")

@@ -1,4 +1,4 @@
-"""Exports of 4D meshes: animated glTF (.glb), USD, OBJ sequences, previews, a viewer.
+"""Exports of 4D meshes: animated glTF (.glb), USD, OBJ sequences, rigs, previews, a viewer.
 
 Public API::
 
@@ -7,6 +7,8 @@ Public API::
     paths = write_all(seq, "out/", force=False)        # {"glb": out/animation.glb, ...}
     back = read_sequence(paths["glb"])                 # user units, seams welded back
     convert_sequence("frames_obj/", "animation.glb")   # any readable format → any format
+    rig = rig_sequence(seq, RigConfig(bones=16))       # bones + skin weights (Dem Bones)
+    write_skinned_glb(seq, rig, "rig.glb"); write_usd_skel(seq, rig, "rig.usda")
     with serve("out/") as server: print(server.url)    # the browser viewer
 """
 
@@ -31,6 +33,12 @@ _EXPORTS = {
     "write_sequence": "convert",
     "write_all": "convert",
     "convert_sequence": "convert",
+    "RigConfig": "rig",
+    "rig_sequence": "rig",
+    "write_skinned_glb": "gltf_skin",
+    "read_skinned_glb": "gltf_skin",
+    "write_usd_skel": "usd_skel",
+    "read_usd_skel": "usd_skel",
     "ViewerServer": "viewer_server",
     "serve": "viewer_server",
 }

@@ -283,10 +283,10 @@ def _cluster(rest: np.ndarray, frames: np.ndarray, k: int) -> np.ndarray:
         dist = np.minimum(dist, ((x - x[nxt]) ** 2).sum(1))
     c = x[centers]
     labels = np.zeros(len(x), np.int64)
-    for _ in range(_KMEANS_ITERS):
+    for it in range(_KMEANS_ITERS):
         d = sq[:, None] - 2.0 * x @ c.T + (c * c).sum(1)[None]
         new = d.argmin(1)
-        if np.array_equal(new, labels) and _ > 0:
+        if it > 0 and np.array_equal(new, labels):
             break
         labels = new
         for j in range(len(c)):
