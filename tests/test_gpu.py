@@ -107,11 +107,19 @@ def test_renderer_float32_views_of_a_batch_on_cuda_equal_the_cpu():
     v, f = _jittered_sphere(torch.float32)
     cams = _views(4, 64, torch.float32)
     colors = torch.rand(v.shape, generator=torch.Generator().manual_seed(5))
-    ref = render(v, f, cams, vertex_colors=colors)
-    got = render(v.to(DEVICE), f.to(DEVICE), cams.to(DEVICE), vertex_colors=colors.to(DEVICE))
-    same = (got.face_id.cpu() == ref.face_id).float().mean()
-    assert same > 0.999  # float32 edge tests may flip a pixel on an edge
-    inside = (got.face_id.cpu() == ref.face_id)[..., None].expand_as(ref.rgb)
+    # without antialiasing a pixel's color depends on its own face only, so pixels whose
+    # float32 edge test flips (a face edge through the pixel center) can be left out
+    ref = render(v, f, cams, vertex_colors=colors, antialias=False)
+    got = render(
+        v.to(DEVICE),
+        f.to(DEVICE),
+        cams.to(DEVICE),
+        vertex_colors=colors.to(DEVICE),
+        antialias=False,
+    )
+    agree = got.face_id.cpu() == ref.face_id
+    assert agree.float().mean() > 0.999
+    inside = agree[..., None].expand_as(ref.rgb)
     assert_matches(got.rgb, torch.where(inside, ref.rgb, got.rgb.cpu()), "rgb where faces agree")
 
 
