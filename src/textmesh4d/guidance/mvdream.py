@@ -241,6 +241,41 @@ def convert_ldm_unet(state_dict: dict[str, Tensor], config) -> dict[str, Tensor]
     return out
 
 
+def ldm_unet_config(params: dict) -> dict:
+    """The UNet2DConditionModel config of an ldm ``MultiViewUNetModel`` given by the
+    ``unet_config.params`` of its yaml (MVDream's ``sd-v2-base.yaml`` gives SD 2.1 base's).
+
+    Supported: ``use_spatial_transformer`` with ``num_head_channels`` (heads = channels /
+    head channels) or ``num_heads``, ``legacy: false``, one transformer layer, GroupNorm(32),
+    attention at the levels whose downsampling factor is in ``attention_resolutions``.
+    """
+    if params.get("legacy", False) or not params.get("use_spatial_transformer", True):
+        raise ConfigError("only legacy: false ldm UNets with spatial transformers are supported")
+    if params.get("transformer_depth", 1) != 1:
+        raise ConfigError("only ldm UNets with transformer_depth 1 are supported")
+    mc, mult = params["model_channels"], list(params["channel_mult"])
+    channels = [mc * m for m in mult]
+    attention = [2**level in params["attention_resolutions"] for level in range(len(mult))]
+    head_channels = params.get("num_head_channels", -1)
+    heads = [c // head_channels if head_channels > 0 else params["num_heads"] for c in channels]
+    return {
+        "_class_name": "UNet2DConditionModel",
+        "sample_size": params["image_size"],
+        "in_channels": params["in_channels"],
+        "out_channels": params["out_channels"],
+        "block_out_channels": channels,
+        "layers_per_block": params["num_res_blocks"],
+        "down_block_types": ["CrossAttnDownBlock2D" if a else "DownBlock2D" for a in attention],
+        "up_block_types": ["CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(attention)],
+        "cross_attention_dim": params["context_dim"],
+        "attention_head_dim": heads,  # diffusers' UNet2D reads it as the number of heads
+        "norm_num_groups": 32,
+        "use_linear_projection": bool(params.get("use_linear_in_transformer", False)),
+        "flip_sin_to_cos": True,
+        "freq_shift": 0,
+    }
+
+
 def load_ldm_checkpoint(path) -> dict[str, Tensor]:
     """The state dict of a torch or safetensors checkpoint (memory-mapped when possible)."""
     if str(path).endswith(".safetensors"):
