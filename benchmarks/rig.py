@@ -1,8 +1,8 @@
 """Benchmark of the skinning decomposition (``textmesh4d rig``): time and error per bone count.
 
 The input is a demo run directory (``--run``, e.g. the output of
-``textmesh4d demo --scene flag``: the fitted frames), or by default the ground-truth
-frames of the built-in ``flag`` scene (12 frames). For each bone count it runs
+``textmesh4d demo --scene flag``: the fitted frames), or the ground-truth frames of a
+built-in scene (``--scene``, default ``flag``; 12 frames). For each bone count it runs
 :func:`~textmesh4d.export.rig.rig_sequence` ``--repeat`` times and reports the fastest
 wall time (clustering, Dem Bones, pruning, evaluation), the bones kept, the RMSE and the
 maximum vertex error relative to the bounding-box diagonal. It also reports the process's
@@ -11,6 +11,7 @@ closer to the run's own cost than the wall time.
 
     python benchmarks/rig.py                                  # the flag scene, 4-32 bones
     python benchmarks/rig.py --run out/flag --bones 16        # a demo's output
+    python benchmarks/rig.py --scene flapping --bones 3 6     # rigid parts
     python benchmarks/rig.py --threads 1 --json rig.json      # one solver thread; JSON too
 """
 
@@ -26,7 +27,8 @@ from pathlib import Path
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", type=Path, help="a run directory or animation (default: flag)")
+    parser.add_argument("--run", type=Path, help="a run directory or animation file")
+    parser.add_argument("--scene", default="flag", help="built-in scene when no --run")
     parser.add_argument("--bones", type=int, nargs="+", default=[4, 8, 16, 32])
     parser.add_argument("--max-influences", type=int, default=4)
     parser.add_argument("--iterations", type=int, default=30)
@@ -44,10 +46,11 @@ def main() -> None:
     else:
         from textmesh4d.dynamic.scenes import load_scene
 
-        scene = load_scene("flag", 12)
-        sequence, source = MeshSequence(scene.mesh, scene.gt_frames), "flag scene (ground truth)"
+        scene = load_scene(args.scene, 12)
+        sequence = MeshSequence(scene.mesh, scene.gt_frames)
+        source = f"{args.scene} scene (ground truth)"
     print(f"{source}: {sequence.num_frames} frames, {sequence.num_vertices} vertices")
-    print(f"{'bones':>5} {'kept':>5} {'seconds':>8} {'CPU s':>8} {'RMSE %':>8} {'max %':>8}")
+    print(f"{'bones':>5} {'kept':>5} {'seconds':>8} {'CPU s':>8} {'RMSE %':>9} {'max %':>9}")
     rows = []
     for bones in args.bones:
         config = RigConfig(
@@ -73,8 +76,8 @@ def main() -> None:
         rows.append(row)
         print(
             f"{bones:>5} {rig.num_bones:>5} {row['seconds']:>8.2f} {row['cpu_seconds']:>8.2f} "
-            f"{100 * row['rmse']:>8.3f} "
-            f"{100 * row['max']:>8.3f}"
+            f"{100 * row['rmse']:>9.3g} "
+            f"{100 * row['max']:>9.3g}"
         )
     if args.json:
         info = {
