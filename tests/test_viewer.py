@@ -181,6 +181,11 @@ def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
             again = shot()
             page.check("#bones")
             bones = shot()
+            # three.js's own skinning of every keyframe is the rig's frame
+            skinned = []
+            for i in range(8):
+                page.evaluate(f"viewer.setFrame({i})")
+                skinned.append(page.evaluate("viewer.skinnedPositions()"))
         finally:
             browser.close()
     assert problems == []
@@ -190,6 +195,10 @@ def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
     assert changed > 0.02  # the bones move the skin between keyframes
     assert (np.abs(again - first).sum(-1) > 30).mean() < 0.1 * changed  # and frame 0 comes back
     assert (np.abs(bones - first).sum(-1) > 30).mean() > 0.001  # the skeleton's lines show
+    for i, frame in enumerate(skinned):
+        canonical = np.rint(frame["canonical"]).astype(int)
+        got = np.asarray(frame["positions"])
+        assert np.abs(got - rig.frames.numpy()[i][canonical]).max() < 1e-5, i
 
 
 def test_view_command_serves_until_stopped(tmp_path):

@@ -90,6 +90,24 @@ function skinnedBox(root) {
   return box;
 }
 
+function skinnedPositions() {
+  // world positions of the first skinned mesh's vertices as three.js skins them now
+  // (for the end-to-end test), with each vertex's _CANONICAL_INDEX
+  let mesh = null;
+  scene.traverse((obj) => { if (!mesh && obj.isSkinnedMesh) mesh = obj; });
+  if (!mesh) return null;
+  scene.updateMatrixWorld(true);
+  mesh.skeleton.update();
+  const { position, _canonical_index: canonical } = mesh.geometry.attributes;
+  const p = new THREE.Vector3();
+  const out = [];
+  for (let v = 0; v < position.count; v++) {
+    mesh.getVertexPosition(v, p).applyMatrix4(mesh.matrixWorld);
+    out.push([p.x, p.y, p.z]);
+  }
+  return { positions: out, canonical: canonical ? Array.from(canonical.array) : null };
+}
+
 function frameCamera(root) {
   // the bounding box of every frame in world space (three's own box adds up all morph
   // deltas, which overestimates it), so the mesh stays in view while it moves
@@ -192,6 +210,7 @@ window.viewer = {
   get frames() { return state.frames; }, get fps() { return state.fps; },
   get skinned() { return state.skinned; },
   get bones() { return state.skeleton ? state.skeleton.bones.length : 0; },
+  skinnedPositions,
 };
 load().then(
   () => { document.body.dataset.state = "ready"; },
