@@ -27,6 +27,7 @@ at most ``every`` steps.
 
 from __future__ import annotations
 
+import gc
 import logging
 import random
 import re
@@ -52,6 +53,7 @@ from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
 from textmesh4d.guidance.clip_score import CLIPScoreConfig
 from textmesh4d.guidance.presets import PriorsPreset, get_preset
+from textmesh4d.memory import PhaseMemory
 from textmesh4d.render.camera import Cameras
 from textmesh4d.rundir import RunDirectory
 from textmesh4d.static.stage import StaticStage, StaticStageConfig
@@ -365,6 +367,10 @@ class _Run:
         self.threads_at_start = torch.get_num_threads()
         self.threads = self.threads_at_start
         self._mark = time.perf_counter()
+        self.memory = PhaseMemory(self.device)
+        """Peak memory of each phase (metrics.json: peak_memory.phases)."""
+        self.saved_video_state: dict = {}
+        """The video guidance's part of a checkpoint, loaded once that guidance is built."""
 
     # ----------------------------------------------------------------- building
     def build(self) -> None:
@@ -379,7 +385,8 @@ class _Run:
         if not cfg.from_mesh:
             self.guidance_3d = build_guidance(p.mvdream, cfg.prompt, device=self.device)
             self.guidance_2d = build_guidance(p.static_2d_config, cfg.prompt, device=self.device)
-        self.guidance_video = build_guidance(p.video, cfg.prompt, device=self.device)
+        # the video prior is built by build_video, once the static priors are released
+        self.guidance_video: Guidance | None = None
         if p.uses_random_weights:
             log.warning(
                 "the priors of preset %s have RANDOM weights (%s): outputs show the plumbing only",
@@ -398,6 +405,26 @@ class _Run:
 
     def guidances(self) -> dict[str, Guidance | None]:
         return {"3d": self.guidance_3d, "2d": self.guidance_2d, "video": self.guidance_video}
+
+    def release_static_priors(self) -> None:
+        """Drop the static stage's priors (their weights; the stage keeps its own state)."""
+        if self.static is not None:
+            self.static.guidances = []
+            self.static.guidance_3d = self.static.guidance_2d = None
+        self.guidance_3d = self.guidance_2d = None
+        gc.collect()
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    def build_video(self) -> None:
+        """Release the static priors, then build the video prior (and load its saved state)."""
+        from textmesh4d.guidance.registry import build_guidance
+
+        self.release_static_priors()
+        cfg = self.config
+        self.guidance_video = build_guidance(cfg.priors.video, cfg.prompt, device=self.device)
+        _load_guidance_state(self.guidance_video, self.saved_video_state)
+        self.saved_video_state = {}
 
     def start_threads(self) -> None:
         """Fix torch's CPU thread count for the run (restored by :meth:`execute`)."""
@@ -442,6 +469,7 @@ class _Run:
         self.saved_rng = state["rng"]
         for key, guidance in self.guidances().items():
             _load_guidance_state(guidance, state["guidances"].get(key, {}))
+        self.saved_video_state = state["guidances"].get("video", {})
         if self.static is not None and "static" in state:
             self.static.load_state_dict(state["static"])
         self.saved_dynamic = state.get("dynamic")
@@ -481,11 +509,16 @@ class _Run:
             if stage.step % c.every == 0:
                 self.checkpoint()
         else:  # a phase change
+            if stage.phase == "done":
+                self.memory.stop()
+            else:
+                self.memory.start(f"static/{stage.phase}")
             self.checkpoint()
 
     def run_static(self) -> None:
         assert self.static is not None
         self._resume_rng()
+        self.memory.start(f"static/{self.static.phase}")
         self.static.run(self.static_hook)
         self.stage_name = "dynamic"
         self.checkpoint()
@@ -509,6 +542,9 @@ class _Run:
 
     def run_dynamic(self) -> None:
         cfg = self.config
+        self.memory.start("dynamic/build")
+        self.build_video()
+        self.memory.start("dynamic")
         mesh, offsets, _ = self.dynamic_inputs()
         self.dynamic = DynamicStage(mesh, self.guidance_video, cfg.dynamic, static_offsets=offsets)
         if self.saved_dynamic is not None:
@@ -619,6 +655,8 @@ class _Run:
         metrics["loss_curves"] = curves
         if final:
             metrics.update(self.final_metrics())
+        metrics["peak_memory"]["cpu_max_rss_bytes"] = self.memory.process_peak_bytes()
+        metrics["peak_memory"]["phases"] = dict(self.memory.phases)
         self.run.write_metrics(metrics)
         return metrics
 
@@ -633,7 +671,9 @@ class _Run:
             ),
             "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
         }
+        self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
+        self.memory.stop()
         return out
 
     @torch.no_grad()
@@ -677,6 +717,7 @@ class _Run:
         with self.run.logging():
             check_priors(self.config)
             self.start_threads()
+            self.memory.start("setup")
             self.build()
             self._tick_as("setup")
             if checkpoint is not None:
@@ -690,6 +731,7 @@ class _Run:
             if self.stage_name == "dynamic":
                 self.run_dynamic()
             if self.stage_name in ("export", "done"):
+                self.memory.start("export")
                 exports = self.run_export()
                 self.stage_name = "done"
                 self.checkpoint()  # a resume of a finished run only writes the exports again

@@ -95,8 +95,19 @@ class PriorsPreset:
 
 
 def paper_preset() -> PriorsPreset:
-    """The method's models and settings (needs a GPU and the published weights)."""
-    return PriorsPreset(name="paper")
+    """The method's models and settings (needs a GPU and the published weights).
+
+    Every prior encodes its renders one image per VAE call with activation checkpointing
+    (the same values and gradients as one batched call, one extra encoder forward): with
+    gradient through the encoder, one 512² image keeps about 3 GiB of fp32 activations
+    and one 320×576 video frame about 2 GiB, so the 4 SD views or 2 × 12 video frames of a
+    step would otherwise need 12 or 50 GiB.
+    """
+    preset = PriorsPreset(name="paper")
+    for prior in (preset.mvdream, preset.sds, preset.vsd, preset.video):
+        prior.vae.chunk_size = 1
+        prior.vae.checkpoint = True
+    return preset
 
 
 def cpu_tiny_preset() -> PriorsPreset:
@@ -127,13 +138,11 @@ def paper_lowvram_preset() -> PriorsPreset:
     fp16 on CUDA), SDPA attention, VAE encoding one image per call with activation
     checkpointing, and only 4 video frames differentiated through the VAE (4D-fy's
     ``low_ram_vae``)."""
-    preset = paper_preset()
+    preset = paper_preset()  # already one image per VAE call, checkpointed
     preset.name = "paper-lowvram"
     for prior in (preset.mvdream, preset.sds, preset.vsd, preset.video):
         prior.loading.precision = Precision.AUTO
         prior.loading.attention = AttentionBackend.SDPA
-        prior.vae.chunk_size = 1
-        prior.vae.checkpoint = True
     preset.video.vae.frames_with_grad = LOWVRAM_FRAMES_WITH_GRAD
     return preset
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import gzip
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -151,27 +152,27 @@ def unet_config(kind: TinyKind, folder: Path) -> dict:
     return config
 
 
-def build_unet(kind: TinyKind, folder: Path, seed: int, dtype, device) -> torch.nn.Module:
-    from diffusers import UNet2DConditionModel, UNet3DConditionModel
+def model_factories(kind: TinyKind, model: str = "") -> dict[str, Callable[[], torch.nn.Module]]:
+    """name → constructor (no weights filled) of the UNet, VAE and text encoder of ``kind``.
 
-    config = unet_config(kind, folder)
-    cls = UNet3DConditionModel if "3D" in config.get("_class_name", "") else UNet2DConditionModel
-    return materialize(lambda: cls.from_config(config), seed, dtype, device)
-
-
-def build_vae(folder: Path, seed: int, dtype, device) -> torch.nn.Module:
-    from diffusers import AutoencoderKL
-
-    config = read_config(folder / "vae" / "config.json")
-    return materialize(lambda: AutoencoderKL.from_config(config), seed, dtype, device)
-
-
-def build_text_encoder(folder: Path, seed: int, device) -> torch.nn.Module:
-    """The CLIPTextModel of ``folder`` in fp32 (as the pretrained loader keeps it)."""
+    Run under ``torch.device("meta")`` they build the full-size modules without memory,
+    e.g. to count parameters.
+    """
+    from diffusers import AutoencoderKL, UNet2DConditionModel, UNet3DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    config = CLIPTextConfig.from_dict(read_config(folder / "text_encoder" / "config.json"))
-    return materialize(lambda: CLIPTextModel(config), seed, torch.float32, device)
+    folder, _ = config_folders(kind, model)
+    unet = unet_config(kind, folder)
+    unet_class = (
+        UNet3DConditionModel if "3D" in unet.get("_class_name", "") else UNet2DConditionModel
+    )
+    vae = read_config(folder / "vae" / "config.json")
+    text = CLIPTextConfig.from_dict(read_config(folder / "text_encoder" / "config.json"))
+    return {
+        "unet": lambda: unet_class.from_config(unet),
+        "vae": lambda: AutoencoderKL.from_config(vae),
+        "text_encoder": lambda: CLIPTextModel(text),
+    }
 
 
 def random_components(
@@ -189,9 +190,11 @@ def random_components(
     ``seed + 2``, so each is the same for the same seed whichever others are built.
     """
     folder, aux = config_folders(kind, model)
-    unet = build_unet(kind, folder, seed, dtype, device)
-    vae = build_vae(folder, seed + 1, dtype, device)
-    text_encoder = build_text_encoder(folder, seed + 2, device)
+    build = model_factories(kind, model)
+    unet = materialize(build["unet"], seed, dtype, device)
+    vae = materialize(build["vae"], seed + 1, dtype, device)
+    # fp32 whatever ``dtype``, as the pretrained loader keeps it
+    text_encoder = materialize(build["text_encoder"], seed + 2, torch.float32, device)
     alphas_cumprod, prediction_type = load_scheduler_values(aux)
     return DiffusionComponents(
         unet=unet,
