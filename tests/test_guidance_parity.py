@@ -30,7 +30,7 @@ from textmesh4d.guidance.base import GuidanceInput
 from textmesh4d.guidance.mvdream import TO_MVDREAM_WORLD, MVDreamConfig, mvdream_camera
 from textmesh4d.guidance.prompts import PromptConfig, PromptEmbeddings
 from textmesh4d.guidance.registry import build_guidance
-from textmesh4d.guidance.score_distillation import AttentionBackend, VaeEncodeConfig
+from textmesh4d.guidance.score_distillation import AttentionBackend
 from textmesh4d.guidance.sds import SDSConfig
 from textmesh4d.guidance.video import VideoSDSConfig
 from textmesh4d.render.camera import Cameras
@@ -159,8 +159,8 @@ def test_fourdfy_video_sds_latent_gradient():
 
 
 def test_fourdfy_video_sds_rgb_gradient():
-    # 4D-fy encodes the frames of one video in one VAE call
-    guidance, io = _fourdfy(vae=VaeEncodeConfig(chunk_size=None))
+    # 4D-fy encodes the frames of a video in one VAE call, we one at a time: same bits here
+    guidance, io = _fourdfy()
     posterior = io["rgb/vae_posterior_noise"]  # (F,4,40,72): frame f from rgb/rgb[f]
     seen = force(guidance, io["rgb/t"], io["rgb/noise"], posterior)
     frames = io["rgb/rgb"][None].clone().requires_grad_(True)  # (1,F,20,36,3)
