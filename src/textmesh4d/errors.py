@@ -40,3 +40,9 @@ class ReferenceDataError(TextMesh4DError):
 
 class RenderError(TextMesh4DError):
     """Inputs to the renderer are inconsistent (shapes, devices, dtypes)."""
+
+
+class RunStopped(TextMesh4DError):
+    """A run stopped on request (its stop file) after writing a checkpoint; resume continues it."""
+
+    exit_code: int = 130

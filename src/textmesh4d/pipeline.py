@@ -54,6 +54,7 @@ from textmesh4d.guidance.base import Guidance
 from textmesh4d.guidance.clip_score import CLIPScoreConfig
 from textmesh4d.guidance.presets import PriorsPreset, get_preset
 from textmesh4d.memory import PhaseMemory
+from textmesh4d.progress import RunProgress
 from textmesh4d.render.camera import Cameras
 from textmesh4d.rundir import RunDirectory
 from textmesh4d.static.stage import StaticStage, StaticStageConfig
@@ -371,6 +372,8 @@ class _Run:
         """Peak memory of each phase (metrics.json: peak_memory.phases)."""
         self.saved_video_state: dict = {}
         """The video guidance's part of a checkpoint, loaded once that guidance is built."""
+        self.live = RunProgress(run.path)
+        """progress.json after every step, and the stop request (textmesh4d/progress.py)."""
 
     # ----------------------------------------------------------------- building
     def build(self) -> None:
@@ -496,8 +499,35 @@ class _Run:
         self.dynamic.load_state_dict(state["stage"])
         self.dynamic_history = list(state["history"])
 
+    # ----------------------------------------------------------------- progress
+    def report(self, phase: str, step: int, total: int, losses: dict[str, float]) -> None:
+        """Rewrite progress.json; on a stop request write a checkpoint and raise RunStopped."""
+        elapsed = sum(self.timings.values()) + time.perf_counter() - self._mark
+        self.live.report(self.stage_name, phase, step, total, losses, elapsed)
+        if self.live.stop_requested() and self.stage_name in ("static", "dynamic"):
+            from textmesh4d.errors import RunStopped
+
+            self.checkpoint()
+            log.info("stopped on request at %s/%s step %d", self.stage_name, phase, step)
+            raise RunStopped(
+                f"stopped at {self.stage_name} {phase} step {step}/{total} with a checkpoint; "
+                f"continue with: textmesh4d generate --resume {self.run.path}"
+            )
+
+    def _static_report(self, stage: StaticStage) -> None:
+        total = {"neus": self.config.static.optim.steps, "refine": self.config.static.refine.steps}
+        prefix = f"{stage.phase}/"
+        losses = {
+            k[len(prefix) :]: v[-1] for k, v in stage.history.items() if k.startswith(prefix) and v
+        }
+        self.report(stage.phase, stage.step, total.get(stage.phase, 0), losses)
+
     # ----------------------------------------------------------------- stages
     def static_hook(self, stage: StaticStage) -> None:
+        self._static_hook(stage)
+        self._static_report(stage)
+
+    def _static_hook(self, stage: StaticStage) -> None:
         c = self.config.checkpoints
         if stage.phase in ("neus", "refine") and stage.step > 0:
             if c.preview_every and stage.step % c.preview_every == 0:
@@ -570,6 +600,7 @@ class _Run:
                     self.preview_dynamic()
                 if self.dynamic_step % c.every == 0:
                     self.checkpoint()
+                self.report("dynamic", self.dynamic_step, steps, record)
         with torch.no_grad():
             self.frames = self.dynamic.frames().detach().float()
         self.stage_name = "export"
@@ -716,6 +747,7 @@ class _Run:
     def _execute(self, checkpoint: dict | None) -> RunResult:
         with self.run.logging():
             check_priors(self.config)
+            self.live.clear_stop()
             self.start_threads()
             self.memory.start("setup")
             self.build()
@@ -731,11 +763,14 @@ class _Run:
             if self.stage_name == "dynamic":
                 self.run_dynamic()
             if self.stage_name in ("export", "done"):
+                self.report("export", 0, 0, {})
                 self.memory.start("export")
                 exports = self.run_export()
                 self.stage_name = "done"
                 self.checkpoint()  # a resume of a finished run only writes the exports again
                 metrics = self.write_metrics(final=True)
+                elapsed = sum(self.timings.values())
+                self.live.report("done", "done", 0, 0, {}, elapsed, state="done")
             _, _, canonical = self.dynamic_inputs()
             log.info("run finished: %s", self.run.path)
             assert self.frames is not None
