@@ -459,6 +459,12 @@ def animate(
     _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet)
 
 
+# --- app (the local web page; Gradio is imported only when it runs) ---
+from textmesh4d.app.cli import app_command  # noqa: E402
+
+app.command("app")(app_command)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     # a user of the command wants the warning, not the source line that raised it
     print(f"warning: {message}", file=sys.stderr if file is None else file)

@@ -1,0 +1,88 @@
+"""Starting and stopping the web app: Gradio's server, the viewer routes and the job queue.
+
+Gradio serves files only from the runs folder and the viewer's own folder (its
+``allowed_paths``); its cache and its uploads go to ``RUNS/.gradio`` (``GRADIO_TEMP_DIR``),
+and uploaded meshes are copied to ``RUNS/uploads/`` under generated names. The server binds
+127.0.0.1 unless ``host`` says otherwise and asks for no share link unless ``share`` is set.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+from textmesh4d.app.config import AppConfig
+from textmesh4d.app.jobs import JobQueue
+from textmesh4d.app.submit import Submitter
+from textmesh4d.config import validate
+from textmesh4d.errors import ConfigError
+
+GRADIO_DIR = ".gradio"
+"""Folder of the runs folder holding Gradio's cache and uploads."""
+
+
+def free_port(host: str) -> int:
+    """A port that is free on ``host`` right now."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class AppServer:
+    """The running app; ``start()`` serves in the background, ``close()`` stops jobs and server."""
+
+    def __init__(self, config: AppConfig) -> None:
+        from textmesh4d.export.viewer_server import find_viewer_dir
+
+        validate(config)
+        self.config = config
+        self.runs = Path(config.runs).resolve()
+        self.runs.mkdir(parents=True, exist_ok=True)
+        self.viewer_dir = find_viewer_dir(config.viewer_dir).resolve()
+        # Gradio reads its cache folder when imported: set it first (uploads land there too)
+        os.environ["GRADIO_TEMP_DIR"] = str(self.runs / GRADIO_DIR)
+        os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
+        from textmesh4d.app.page import build_page
+
+        self.queue = JobQueue(config.jobs_per_device)
+        self.submitter = Submitter(config, self.queue)
+        self.submitter.runs = self.runs
+        self.page = build_page(config, self.queue, self.submitter)
+        self.url: str | None = None
+        self.share_url: str | None = None
+
+    def start(self) -> AppServer:
+        from textmesh4d.app.page import CSS
+        from textmesh4d.app.viewer import mount_viewer
+
+        c = self.config
+        port = c.port or free_port(c.host)
+        try:
+            _, url, share = self.page.launch(
+                server_name=c.host,
+                server_port=port,
+                share=c.share,
+                prevent_thread_lock=True,
+                inbrowser=False,
+                quiet=True,
+                show_error=True,
+                allowed_paths=[str(self.runs), str(self.viewer_dir)],
+                max_file_size=f"{c.max_upload_mb:g}mb",
+                css=CSS,
+                ssr_mode=False,
+                footer_links=[],
+            )
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {c.host}:{port} ({exc})") from None
+        mount_viewer(self.page.app, self.runs, self.viewer_dir)
+        self.url, self.share_url = url, share
+        return self
+
+    def wait(self) -> None:
+        """Serve until interrupted (Ctrl-C)."""
+        self.page.block_thread()
+
+    def close(self) -> None:
+        self.queue.close()
+        self.page.close()
