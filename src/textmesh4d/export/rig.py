@@ -167,7 +167,7 @@ def decompose(
         frames: (L,V,3) vertices of each frame, same vertex order, L >= 2.
         faces: (F,3) triangles (Dem Bones smooths the weights over the mesh's edges).
         config: bones, influences, iterations (:class:`RigConfig`).
-        progress: show a progress bar while evaluating the frames.
+        progress: show progress bars over the solver's iterations and the frames.
 
     Returns:
         A :class:`Rig` on the CPU in float64, with its error against ``frames``.
@@ -183,7 +183,7 @@ def decompose(
     num_bones = min(config.bones, len(rest_np))
     influences = min(config.max_influences, num_bones)
     labels = _cluster(rest_np, frames_np, num_bones)
-    weights, transforms = _solve(rest_np, frames_np, faces_np, labels, influences, config)
+    weights, transforms = _solve(rest_np, frames_np, faces_np, labels, influences, config, progress)
     weights = _prune(weights, influences)
     used = weights.max(0) > 0
     weights, transforms = weights[:, used], transforms[:, used]
@@ -297,7 +297,7 @@ def _cluster(rest: np.ndarray, frames: np.ndarray, k: int) -> np.ndarray:
     return labels.astype(np.int64)
 
 
-def _solve(rest, frames, faces, labels, influences, config):
+def _solve(rest, frames, faces, labels, influences, config, progress=False):
     """Dem Bones from rigid one-cluster-per-bone weights: (V,B) weights, (L,B,4,4) transforms."""
     try:
         from py_dem_bones.portable import _prepare_solver, _read_skinning_result
@@ -319,7 +319,11 @@ def _solve(rest, frames, faces, labels, influences, config):
         init = np.zeros((num_bones, len(rest)))
         init[labels, np.arange(len(rest))] = 1.0
         solver.set_weights(init)
-        solver.compute()
+        # Dem Bones' compute(), one iteration at a time: transforms, then weights
+        solver.init()
+        for _ in tqdm(range(config.iterations), desc="rig", leave=False, disable=not progress):
+            solver.computeTranformations()
+            solver.computeWeights()
         result = _read_skinning_result(solver)
     except (ValueError, RuntimeError) as exc:
         raise ExportError(f"skinning decomposition failed ({exc})") from None
