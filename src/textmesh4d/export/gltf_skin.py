@@ -132,12 +132,13 @@ def write_skinned_glb(
     attributes = {"POSITION": b.array(base, "VEC3", bounds=True)}
     indices = add_surface(b, attributes, mesh, split)
     component, dtype = (_UBYTE, np.uint8) if joints_count <= 256 else (_USHORT, np.uint16)
+    weights32 = _float32_weights(weights)
     for s in range(sets):
         cols = slice(4 * s, 4 * s + 4)
         w = weights[canon, cols]
         joint = np.where(w > 0, bone_idx[canon, cols] + 1, 0).astype(dtype)
         attributes[f"JOINTS_{s}"] = b.array(joint, "VEC4", component)
-        attributes[f"WEIGHTS_{s}"] = b.array(_float32_weights(weights)[canon, cols], "VEC4")
+        attributes[f"WEIGHTS_{s}"] = b.array(weights32[canon, cols], "VEC4")
 
     centers, trans, quats = joint_tracks(rig, offset)
     ibm = np.tile(np.eye(4), (joints_count, 1, 1))
