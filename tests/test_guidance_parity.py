@@ -304,3 +304,24 @@ def test_mvdream_threestudio_x0_reconstruction_gradient(tmp_path, rescale):
         assert rel(grad, io["latent/dloss_dlatents"]) <= TOL
     else:  # the target is x̂0 itself
         assert rel(grad, (io["latent/latents"] - io["latent/x0_recon"]) / 8) <= TOL
+
+
+@pytest.mark.parametrize("target", ["threestudio-sds/tiny-sd", "4dfy-video-sds/tiny-zeroscope"])
+def test_math_attention_matches_sdpa(target):
+    """The ``math`` kernel is the same attention as SDPA, rounded in ldm's order."""
+    config = (VideoSDSConfig if "zeroscope" in target else SDSConfig)(model=str(DATA / target))
+    unets = {}
+    for backend in (AttentionBackend.SDPA, AttentionBackend.MATH):
+        config.attention = backend
+        unets[backend] = build_guidance(config, "abc").components.unet
+    processors = unets[AttentionBackend.MATH].attn_processors.values()
+    assert {type(p).__name__ for p in processors} == {"MathAttnProcessor"}
+    g = torch.Generator().manual_seed(0)
+    shape = (2, 4, 3, 8, 8) if "zeroscope" in target else (2, 4, 8, 8)
+    x, context = torch.randn(shape, generator=g), torch.randn(2, 77, 32, generator=g)
+    with torch.no_grad():
+        a, b = (
+            u(x, torch.tensor([10, 900]), encoder_hidden_states=context).sample
+            for u in unets.values()
+        )
+    assert 0 < rel(b, a) <= 1e-5  # 1e-6 measured
