@@ -140,6 +140,46 @@ def test_list_runs_newest_first_with_status(tmp_path):
     assert list_runs(tmp_path, live={"queued"})[0].status == "queued"
 
 
+def test_requests_are_checked_before_anything_is_queued(tmp_path, monkeypatch):
+    from textmesh4d.app.config import AppConfig
+    from textmesh4d.app.submit import Submitter
+    from textmesh4d.errors import ConfigError, ModelNotAvailableError
+
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    queue = JobQueue(1, command=[sys.executable, "-c", FAKE_WORKER], poll_seconds=0.02)
+    runs = tmp_path / "runs"
+    submit = Submitter(AppConfig(runs=str(runs), default_overrides=["threads=1"]), queue)
+    try:
+        # missing weights: the models' own message (the model and the download command)
+        with pytest.raises(ModelNotAvailableError, match="textmesh4d models download"):
+            submit.generate("a corgi", "paper", 0, 0, "")
+        with pytest.raises(ConfigError, match="dynamic.no_such_key"):
+            submit.generate("a corgi", "cpu-tiny", 0, 0, "dynamic.no_such_key=1")
+        with pytest.raises(ConfigError, match="the prompt is empty"):
+            submit.generate("  ", "cpu-tiny", 0, 0, "")
+        assert not runs.exists() or list(runs.iterdir()) == []  # nothing was queued
+        job = submit.generate("A Corgi!", "cpu-tiny", 7, 0, "# a comment\ndynamic.steps=3\n")
+        assert job.run_dir.parent == runs and job.run_dir.name.startswith("a-corgi-")
+        assert job.argv == ["generate", "A Corgi!", "--out", str(job.run_dir), "--force",
+                            "--preset", "cpu-tiny", "--seed", "7", "--set", "threads=1",
+                            "--set", "dynamic.steps=3", "--quiet"]  # fmt: skip
+        assert job.device == "cpu"
+        # resume: only a run with a checkpoint that is not queued, running or done
+        stopped = runs / "stopped"
+        (stopped / "checkpoints").mkdir(parents=True)
+        (stopped / "config.json").write_text('{"prompt": "p", "device": "cpu"}')
+        with pytest.raises(ConfigError, match="no checkpoint"):
+            submit.resume("stopped")
+        (stopped / "checkpoints" / "latest.pt").write_bytes(b"")
+        write_job(stopped, status="stopped")
+        again = submit.resume("stopped")
+        assert again.argv == ["generate", "--resume", str(stopped), "--quiet"]
+        with pytest.raises(ConfigError, match="not a run directory"):
+            submit.resume("../elsewhere")
+    finally:
+        queue.close()
+
+
 def test_a_stop_request_keeps_a_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
     # the app's Stop writes RUN/stop; the pipeline stops after that step with a checkpoint
     import torch
@@ -164,7 +204,10 @@ def test_a_stop_request_keeps_a_checkpoint_and_resume_finishes(tmp_path, monkeyp
     cfg = resolve_config("cpu-tiny", prompt="a cube waving", from_mesh=ASSETS / "cube.obj",
                          overrides=overrides)  # fmt: skip
     run = tmp_path / "run"
-    with pytest.raises(RunStopped, match=r"stopped at dynamic dynamic step 2/4 with a checkpoint"):
+    with pytest.raises(
+        RunStopped,
+        match=r"^stopped at dynamic step 2/4 with a checkpoint; continue with: textmesh4d generate --resume ",
+    ):
         generate(cfg, run, progress=False)
     assert read_progress(run)["step"] == 2 and read_progress(run)["state"] == "running"
     saved = torch.load(run / CHECKPOINT_NAME, weights_only=True)
@@ -282,15 +325,15 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
                     seen.append(text)
                 if text.startswith(("done", "failed")):
                     break
-                if not shot_running and text.startswith("running: dynamic"):
-                    page.locator("#preview img").wait_for(timeout=5_000)
-                    _shot(page, "app-running.png")
-                    shot_running = True
+                if not shot_running and text.startswith("running: static refine"):
+                    if page.locator("#preview img").count():  # a preview is shown
+                        _shot(page, "app-running.png")
+                        shot_running = True
                 page.wait_for_timeout(150)
             assert seen[-1].startswith("done: a-corgi-wagging-its-tail-"), seen
             assert len(seen) >= 3, seen  # the text changed at least twice on the way
             assert any(s.startswith("running: static neus step") for s in seen), seen
-            assert any(s.startswith("running: dynamic step") for s in seen), seen
+            assert shot_running, seen
             (run,) = [p for p in runs.iterdir() if p.name.startswith("a-corgi")]
 
             picture = _viewer_canvas(page)

@@ -508,9 +508,10 @@ class _Run:
             from textmesh4d.errors import RunStopped
 
             self.checkpoint()
-            log.info("stopped on request at %s/%s step %d", self.stage_name, phase, step)
+            where = self.stage_name if phase == self.stage_name else f"{self.stage_name} {phase}"
+            log.info("stopped on request at %s step %d", where, step)
             raise RunStopped(
-                f"stopped at {self.stage_name} {phase} step {step}/{total} with a checkpoint; "
+                f"stopped at {where} step {step}/{total} with a checkpoint; "
                 f"continue with: textmesh4d generate --resume {self.run.path}"
             )
 

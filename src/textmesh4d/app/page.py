@@ -22,6 +22,7 @@ from textmesh4d.app.config import AppConfig
 from textmesh4d.app.jobs import JobQueue
 from textmesh4d.app.runs import (
     RunInfo,
+    child_run,
     downloads,
     job_line,
     latest_preview,
@@ -46,14 +47,14 @@ VIEWER_EMPTY = "<p>The animation plays here (drag to orbit) once a run is done.<
 
 def priors_note(preset: str) -> str:
     """What the page says about the preset's priors (plainly, when their weights are random)."""
-    from textmesh4d.guidance.presets import get_preset
+    from textmesh4d.pipeline import PIPELINE_PRESETS
 
-    priors = get_preset(preset)
+    priors = PIPELINE_PRESETS[preset]().priors
     if priors.uses_random_weights:
         return (
-            f"**Preset {preset}: the priors have tiny RANDOM weights.** A run goes through every "
-            "step of the pipeline in seconds on a CPU, but its shape, texture and motion show "
-            "the plumbing only, not the method's quality."
+            f"**Preset {preset}: the priors have tiny RANDOM weights.** Its runs go through "
+            "every step of the pipeline, but their shape, texture and motion show the plumbing "
+            "only, not the method's quality."
         )
     info = priors.describe()
     models = ", ".join(
@@ -170,7 +171,8 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         return f"{job_line(job.run_dir, job.status, queue.position(job.id), job.device)} ({what})"
 
     def on_open(name):
-        info = run_info(runs / name, name in queue.live_runs()) if name else None
+        run = child_run(runs, name)
+        info = run_info(run, name in queue.live_runs()) if run is not None else None
         if info is None:
             return [{}, *cleared(f"failed: {name or '(none)'} is not a run directory")]
         job = queue.job_for(info.path)

@@ -236,6 +236,14 @@ def metrics_summary(run_dir: Path) -> dict[str, Any]:
     return out
 
 
+def child_run(runs: Path, name: str | None) -> Path | None:
+    """``runs/name`` when ``name`` is a plain folder name directly inside ``runs``, else None."""
+    if not name or name.startswith(".") or "/" in name or "\\" in name:
+        return None
+    path = runs / name
+    return path if path.is_dir() and inside(runs, path) else None
+
+
 def inside(root: Path, path: Path) -> bool:
     """Whether ``path`` resolves to a place inside ``root`` (symbolic links followed)."""
     try:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from textmesh4d.app.config import AppConfig
 from textmesh4d.app.jobs import Job, JobQueue
-from textmesh4d.app.runs import read_json, run_status
+from textmesh4d.app.runs import child_run, read_json, run_status
 from textmesh4d.errors import ConfigError, MeshError, TextMesh4DError
 
 UPLOAD_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -163,9 +163,9 @@ class Submitter:
         """Queue ``textmesh4d generate --resume`` for the interrupted run ``name``."""
         from textmesh4d.pipeline import CHECKPOINT_NAME
 
-        run = self.runs / (name or "")
-        config = read_json(run / "config.json") if name else None
-        if config is None:
+        run = child_run(self.runs, name)
+        config = read_json(run / "config.json") if run is not None else None
+        if run is None or config is None:
             raise ConfigError(f"{name or '(none)'}: not a run directory under {self.runs}")
         status = run_status(run, live=name in self.queue.live_runs())
         if status in ("queued", "running", "done"):

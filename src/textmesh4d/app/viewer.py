@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 from urllib.parse import quote
 
-from textmesh4d.app.runs import inside
+from textmesh4d.app.runs import child_run, inside
 
 _THREE_PARTS = ("build/", "examples/jsm/")
 _TYPES = {
@@ -56,10 +56,7 @@ def mount_viewer(app, runs: Path, viewer_dir: Path) -> None:
         return PlainTextResponse("not found", status_code=404)
 
     def run_dir(name: str) -> Path | None:
-        if not name or name.startswith(".") or "/" in name or "\\" in name:
-            return None
-        path = runs / name
-        return path if path.is_dir() and inside(runs, path) else None
+        return child_run(runs, name)
 
     def send(path: Path, root: Path) -> Response:
         if not path.is_file() or not inside(root, path):
