@@ -465,6 +465,13 @@ from textmesh4d.app.cli import app_command  # noqa: E402
 app.command("app")(app_command)
 
 
+# --- batch, report (batch; Ray and the pipeline are imported inside the commands) ---
+from textmesh4d.batch.commands import batch_command, report_command  # noqa: E402
+
+app.command("batch")(batch_command)
+app.command("report")(report_command)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     # a user of the command wants the warning, not the source line that raised it
     print(f"warning: {message}", file=sys.stderr if file is None else file)

@@ -1,0 +1,377 @@
+"""The Ray driver of a batch: one Ray task per job, the manifest kept up to date.
+
+:func:`run_batch` plans every job from what its run directory holds (finished: skipped;
+started: resumed from its checkpoint; new: started), checks the priors' models once,
+connects to Ray (a new local cluster by default, or ``address``), submits one task per job
+with the job's CPUs, GPUs and ``max_retries``, and rewrites ``DIR/manifest.jsonl`` as jobs
+start and finish. A job that fails with one of the project's errors is recorded as failed
+with its one-line message; the other jobs go on. Ctrl-C cancels the running tasks (their
+last checkpoints stay), writes the manifest and says how to continue.
+
+:func:`execute_job` is the task: it runs in a Ray worker and decides from the run
+directory what to do, so that Ray's retry of a task whose worker died resumes the job from
+its last checkpoint instead of starting it again.
+
+Example::
+
+    jobs = make_jobs(read_prompts("prompts.txt"), preset="cpu-tiny", seeds=(0, 1))
+    entries = run_batch(jobs, "runs/batch", BatchConfig(cpus_per_job=2))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import resource
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from textmesh4d.batch.jobs import Job, run_state
+from textmesh4d.batch.manifest import (
+    MANIFEST_NAME,
+    ManifestEntry,
+    manifest_path,
+    read_manifest,
+    summarize_run,
+    write_manifest,
+)
+from textmesh4d.config import param, to_dict, validate
+from textmesh4d.errors import OutputExistsError, TextMesh4DError
+
+log = logging.getLogger(__name__)
+
+LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
+"""Object store of a local cluster: tasks return small dicts (results stay on disk)."""
+
+
+class BatchError(TextMesh4DError):
+    """A batch cannot run: its Ray cluster is unreachable or cannot hold one job."""
+
+
+@dataclass
+class BatchConfig:
+    """How a batch runs its jobs on Ray."""
+
+    address: str = "local"
+    """Ray cluster: ``local`` starts a new local one; ``auto`` or ``HOST:PORT`` connects to a
+    running cluster (``ray start --head``)."""
+    gpus_per_job: float | None = param(None, ge=0)
+    """GPUs reserved per job (None: 1 when the cluster has a GPU, else 0). Ray gives each task
+    its own GPUs through CUDA_VISIBLE_DEVICES; a job runs on one device."""
+    cpus_per_job: float = param(1.0, gt=0)
+    """CPUs reserved per job."""
+    max_retries: int = param(2, ge=0)
+    """Times Ray runs a job again whose worker died; each retry resumes from the checkpoint."""
+    force: bool = False
+    """Start every job again from its beginning (finished ones too), and accept a non-empty
+    output folder that is not a batch directory."""
+    poll_seconds: float = param(0.5, gt=0)
+    """Seconds between looks at the running jobs' run directories."""
+
+
+# --------------------------------------------------------------------------- the task
+def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """Run one job in a Ray worker: resume a started run, start a new one, skip a finished one.
+
+    ``config`` is the job's resolved PipelineConfig as a dict. Returns status (done/failed),
+    error (one line), attempt_seconds, peak_memory and node. The project's errors and any
+    other exception become a failed status (the traceback of the latter goes to run.log).
+    """
+    import ray
+
+    if not ray.get_gpu_ids():
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""  # a CPU job sees no GPU (Ray leaves it set)
+    import torch
+
+    from textmesh4d.config import from_dict
+    from textmesh4d.pipeline import PipelineConfig, generate, resume
+
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    _reset_peak_rss()
+    start = time.perf_counter()
+    status, error = "done", None
+    try:
+        state = run_state(run_dir)
+        if state == "started":
+            resume(run_dir, progress=False)
+        elif state == "new":
+            generate(from_dict(PipelineConfig, config), run_dir, force=True, progress=False)
+    except TextMesh4DError as exc:
+        status, error = "failed", one_line(str(exc))
+    except Exception as exc:  # a bug or a library's failure: this job fails, the others go on
+        status, error = "failed", one_line(f"{type(exc).__name__}: {exc}")
+        if Path(run_dir).is_dir():
+            with open(Path(run_dir) / "run.log", "a", encoding="utf-8") as f:
+                f.write(traceback.format_exc())
+    peak = {"cpu_max_rss_bytes": _peak_rss()}
+    if cuda:
+        peak["cuda_max_allocated_bytes"] = int(torch.cuda.max_memory_allocated())
+        torch.cuda.empty_cache()
+    return {
+        "status": status,
+        "error": error,
+        "attempt_seconds": time.perf_counter() - start,
+        "peak_memory": peak,
+        "node": ray.util.get_node_ip_address(),
+    }
+
+
+def _reset_peak_rss() -> None:
+    # a worker runs many tasks: reset the kernel's high-water mark so the peak is this job's
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def _peak_rss() -> int:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def one_line(text: str) -> str:
+    """The first non-empty line of ``text``."""
+    return next((s.strip() for s in str(text).splitlines() if s.strip()), "")
+
+
+# --------------------------------------------------------------------------- the driver
+def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEntry], list[dict]]:
+    """Every job's manifest entry from its run directory, and its resolved config (as a dict).
+
+    Configs are resolved (ConfigError on the first bad job) before anything is written.
+    """
+    configs = [to_dict(job.config()) for job in jobs]
+    old: dict[str, ManifestEntry] = {}
+    if manifest_path(out).is_file():
+        old = {e.job: e for e in read_manifest(out)}
+    entries = []
+    for job, cfg in zip(jobs, configs):
+        entry = ManifestEntry(
+            job=job.name,
+            prompt=job.prompt,
+            seed=job.seed,
+            kind=job.kind,
+            mesh=job.mesh,
+            run_dir=job.name,
+        )
+        run = out / job.name
+        state = run_state(run)
+        if force:
+            for name in ("config.json", "metrics.json", "checkpoints/latest.pt"):
+                (run / name).unlink(missing_ok=True)
+        elif state == "done":
+            previous = old.get(job.name)
+            if previous is not None:
+                entry.peak_memory, entry.node = previous.peak_memory, previous.node
+                entry.attempt_seconds = previous.attempt_seconds
+            entry = summarize_run(dataclasses.replace(entry, status="done"), out)
+        elif state == "started":
+            saved = json.loads((run / "config.json").read_text(encoding="utf-8"))
+            if (saved.get("prompt"), saved.get("seed")) != (cfg["prompt"], cfg["seed"]):
+                entry.status = "failed"
+                entry.error = (
+                    f"{run} holds the run of another job (prompt {saved.get('prompt')!r}, "
+                    f"seed {saved.get('seed')}); pass --force to start this job there"
+                )
+            else:
+                entry = summarize_run(entry, out)
+        entries.append(entry)
+    return entries, configs
+
+
+def check_models(configs: list[dict]) -> None:
+    """The priors' check (pipeline.check_priors) once per distinct set of priors."""
+    from textmesh4d.config import from_dict
+    from textmesh4d.pipeline import PipelineConfig, check_priors
+
+    seen = set()
+    for cfg in configs:
+        key = json.dumps([cfg["priors"], bool(cfg["from_mesh"])], sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            check_priors(from_dict(PipelineConfig, cfg))
+
+
+def _connect(address: str) -> bool:
+    """Connect to Ray (True when this call started it, so it shuts it down)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = {
+        "include_dashboard": False,
+        "log_to_driver": False,  # the jobs log to their run.log; the terminal shows the bar
+        "logging_level": logging.WARNING,
+    }
+    if address == "local":
+        kwargs["object_store_memory"] = LOCAL_OBJECT_STORE_BYTES
+    try:
+        ray.init(address=address, **kwargs)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        raise BatchError(
+            f"cannot start or reach the Ray cluster {address!r}: {one_line(exc)}"
+        ) from None
+    return True
+
+
+def _resources(config: BatchConfig) -> tuple[float, float]:
+    """(CPUs, GPUs) per job, checked against what the cluster has."""
+    import ray
+
+    have = ray.cluster_resources()
+    cpus, gpu_total = float(have.get("CPU", 0)), float(have.get("GPU", 0))
+    gpus = config.gpus_per_job
+    if gpus is None:
+        gpus = 1.0 if gpu_total >= 1 else 0.0
+    if config.cpus_per_job > cpus or gpus > gpu_total:
+        raise BatchError(
+            f"a job asks for {config.cpus_per_job:g} CPUs and {gpus:g} GPUs; the Ray cluster has "
+            f"{cpus:g} CPUs and {gpu_total:g} GPUs (see --cpus-per-job, --gpus-per-job)"
+        )
+    return config.cpus_per_job, gpus
+
+
+def _task_error(exc: Exception, retries: int) -> str:
+    import ray
+
+    if isinstance(exc, ray.exceptions.RayTaskError) and exc.cause is not None:
+        return one_line(f"{type(exc.cause).__name__}: {exc.cause}")
+    if isinstance(exc, ray.exceptions.WorkerCrashedError):
+        return f"the job's worker died {retries + 1} times: {one_line(exc)}"
+    return one_line(f"{type(exc).__name__}: {exc}")
+
+
+def run_batch(
+    jobs: list[Job],
+    out: str | Path,
+    config: BatchConfig | None = None,
+    *,
+    progress: bool = True,
+    command: str | None = None,
+) -> list[ManifestEntry]:
+    """Run ``jobs`` into the batch directory ``out``; returns the final manifest entries.
+
+    ``command`` is what a Ctrl-C message tells the user to run again (default: a generic
+    hint). Raises ConfigError / ModelNotAvailableError / OutputExistsError / BatchError
+    before any job starts; a job's own failure is in its entry, not raised.
+    """
+    import ray
+
+    config = config or BatchConfig()
+    validate(config)
+    out = Path(out)
+    if (
+        out.is_dir()
+        and not config.force
+        and not manifest_path(out).is_file()
+        and any(out.iterdir())
+    ):
+        raise OutputExistsError(
+            f"{out} is not empty and holds no {MANIFEST_NAME}; pass --force to use it"
+        )
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"{out} exists and is not a folder")
+    entries, configs = plan_batch(jobs, out, config.force)
+    check_models([c for c, e in zip(configs, entries) if e.status == "pending"])
+    out.mkdir(parents=True, exist_ok=True)
+    write_manifest(out, entries)
+    todo = [i for i, e in enumerate(entries) if e.status == "pending"]
+    if not todo:
+        return entries
+    started = _connect(config.address)
+    try:
+        cpus, gpus = _resources(config)
+        task = ray.remote(execute_job).options(
+            num_cpus=cpus, num_gpus=gpus, max_retries=config.max_retries
+        )
+        seen = {i: _mtime(out / entries[i].run_dir) for i in todo}
+        refs = {task.remote(configs[i], str(out / entries[i].run_dir)): i for i in todo}
+        _drive(refs, entries, seen, out, config, progress, command)
+    finally:
+        if started:
+            ray.shutdown()
+    return entries
+
+
+def _mtime(run_dir: Path) -> float | None:
+    try:
+        return (run_dir / "metrics.json").stat().st_mtime
+    except OSError:
+        return None
+
+
+def _drive(refs, entries, seen, out, config, progress, command) -> None:
+    """Wait for the tasks, rewrite the manifest on every change; Ctrl-C stops cleanly."""
+    import ray
+
+    def counts() -> dict[str, int]:
+        return {s: sum(e.status == s for e in entries) for s in ("done", "failed", "running")}
+
+    finished_before = sum(e.status in ("done", "failed") for e in entries)
+    bar = tqdm(
+        total=len(entries), initial=finished_before, desc="batch", unit="job", disable=not progress
+    )
+    try:
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1, timeout=config.poll_seconds)
+            changed = False
+            for ref in ready:
+                i = refs.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    result = {"status": "failed", "error": _task_error(exc, config.max_retries)}
+                e = entries[i]
+                e.status, e.error = result["status"], result.get("error")
+                for key in ("attempt_seconds", "peak_memory", "node"):
+                    if result.get(key) is not None:
+                        setattr(e, key, result[key])
+                entries[i] = summarize_run(e, out)
+                bar.update(1)
+                changed = True
+            for i in refs.values():  # a job is running once its run directory moves
+                now = _mtime(out / entries[i].run_dir)
+                if now != seen[i]:
+                    seen[i] = now
+                    entries[i] = summarize_run(
+                        dataclasses.replace(entries[i], status="running"), out
+                    )
+                    changed = True
+            if changed:
+                write_manifest(out, entries)
+                bar.set_postfix(counts(), refresh=True)
+    except KeyboardInterrupt:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        for e in entries:
+            if e.status == "running":
+                e.status = "pending"
+        write_manifest(out, entries)
+        bar.close()
+        c = counts()
+        again = command or f"the same textmesh4d batch command (--out {out})"
+        print(
+            f"stopped: {c['done']} done, {c['failed']} failed, {len(refs)} not finished "
+            f"(their last checkpoints are kept); to continue, run {again}",
+            file=sys.stderr,
+        )
+        raise
+    finally:
+        bar.close()

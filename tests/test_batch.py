@@ -1,0 +1,422 @@
+"""``textmesh4d batch`` on a local Ray cluster (2 CPUs, started here) and ``textmesh4d report``.
+
+The jobs are cpu-tiny runs made tiny through ``--set`` (2 NeuS steps, 1 refinement step,
+2 dynamic steps; one job 8 dynamic steps so that it is still running when another one has
+finished). The Ray tests share one cluster and one uninterrupted batch, and run in one xdist
+worker (``xdist_group``; ``make test`` passes ``--dist loadgroup``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from textmesh4d.batch.jobs import (
+    Job,
+    make_jobs,
+    parse_seeds,
+    prompt_set_path,
+    read_prompts,
+    run_state,
+    slug,
+)
+from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table
+from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
+from textmesh4d.cli import main
+from textmesh4d.errors import ConfigError
+from textmesh4d.export import read_sequence
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+CUBE = SRC / "textmesh4d" / "assets" / "cube.obj"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox"]
+TINY = [
+    "threads=1",
+    "static.optim.steps=2",
+    "static.refine.steps=1",
+    "dynamic.steps=2",
+    "export.formats=glb,gif,png",
+    "checkpoints.preview_every=0",
+]
+SETS = [a for o in TINY for a in ("--set", o)]
+PROMPTS = [
+    {"prompt": "a cat walking"},
+    {"prompt": "a dog running", "set": ["dynamic.steps=8"]},
+    {"prompt": "a bird flapping its wings"},
+    {"prompt": "a fish swimming"},
+]
+
+
+# --------------------------------------------------------------------------- no Ray
+def test_text_and_json_lines_prompt_files(tmp_path):
+    text = tmp_path / "prompts.txt"
+    text.write_text("# a comment\n\n  a corgi wagging its tail  \na robot waving\n")
+    lines = read_prompts(text)
+    assert [(p.prompt, p.line) for p in lines] == [
+        ("a corgi wagging its tail", 3),
+        ("a robot waving", 4),
+    ]
+    jobs = make_jobs(lines, preset="cpu-tiny", seeds=parse_seeds("0,1,2"), overrides=("a=1",))
+    assert [(j.prompt, j.seed) for j in jobs] == [
+        (p, s) for p in ("a corgi wagging its tail", "a robot waving") for s in (0, 1, 2)
+    ]
+    assert len({j.name for j in jobs}) == 6
+    (tmp_path / "meshes").mkdir()
+    jsonl = tmp_path / "prompts.jsonl"
+    jsonl.write_text(
+        '{"prompt": "a box hopping", "seed": 7, "frames": 5, "mesh": "meshes/box.obj", '
+        '"set": ["dynamic.steps=3"]}\n# skipped\n{"prompt": "a flag"}\n'
+    )
+    box, flag = make_jobs(read_prompts(jsonl), seeds=(0, 1), overrides=("threads=1",))[:2]
+    assert (box.seed, box.frames, box.kind) == (7, 5, "animate")
+    assert box.mesh == str((tmp_path / "meshes" / "box.obj").resolve())
+    assert box.overrides == ("threads=1", "dynamic.steps=3")  # the command's, then the line's
+    assert (flag.kind, flag.seed) == ("generate", 0)
+    assert len(make_jobs(read_prompts(jsonl), seeds=(0, 1))) == 3  # the box has its own seed
+
+
+def test_job_names_are_stable_and_follow_every_setting():
+    job = Job(prompt="a corgi wagging its tail", seed=0, preset="cpu-tiny")
+    # the same job maps to the same directory in every version (a resumed batch finds it)
+    assert job.name == "a-corgi-wagging-its-tail-s0-bbfa68e3"
+    assert Job(prompt="a corgi wagging its tail", seed=1, preset="cpu-tiny").name == (
+        "a-corgi-wagging-its-tail-s1-3aad6cda"
+    )
+    variants = [
+        Job(prompt="a corgi wagging its tail", seed=0, preset="paper"),
+        Job(prompt="a corgi wagging its tail", seed=0, preset="cpu-tiny", frames=8),
+        Job(prompt="a corgi wagging its tail", seed=0, preset="cpu-tiny", mesh="/m.obj"),
+        Job(prompt="a corgi wagging its tail", seed=0, preset="cpu-tiny", overrides=("a=1",)),
+        Job(prompt="A corgi wagging its tail!", seed=0, preset="cpu-tiny"),
+    ]
+    names = {v.name for v in variants}
+    assert len(names) == 5 and job.name not in names
+    assert slug("Ünïcode -- only!!") == "n-code-only" and slug("???") == "job"
+    assert len(slug("x" * 100)) == 40
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ('{"prompt": "x", "sed": 1}\n', "unknown key 'sed'"),
+        ('{"prompt": ""}\n', "non-empty string"),
+        ('{"prompt": "x", "seed": "1"}\n', "'seed' must be an integer"),
+        ('{"prompt": "x", "set": [1]}\n', "key=value strings"),
+        ("not json\n", "not JSON"),
+        ('{"prompt": "x"}\n{"prompt": "x"}\n', "line 2 repeats the job of line 1"),
+        ("# only a comment\n", "holds no prompt"),
+    ],
+)
+def test_bad_prompt_files_are_rejected_with_their_line(tmp_path, content, message):
+    path = tmp_path / "p.jsonl"
+    path.write_text(content)
+    with pytest.raises(ConfigError, match=message):
+        make_jobs(read_prompts(path))
+
+
+def test_the_papers_user_study_prompts_ship_as_a_prompt_set():
+    lines = read_prompts(prompt_set_path("paper-user-study"))
+    assert len(lines) == 48
+    assert lines[0].prompt == "A bee fluttering its wings fast."
+    assert lines[-1].prompt == "Volcano eruption."
+    shared = Path(__file__).resolve().parents[2] / "shared" / "paper-prompts.txt"
+    if shared.is_file():  # the list the set was taken from, where this checkout has it
+        assert [p.prompt for p in lines] == [p.prompt for p in read_prompts(shared)]
+    with pytest.raises(ConfigError, match="known: paper-user-study"):
+        prompt_set_path("paper")
+
+
+def test_missing_weights_stop_the_batch_before_any_job(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "empty-cache"))
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\na dog\n")
+    out = tmp_path / "batch"
+    assert main(["batch", str(prompts), "--out", str(out), "--quiet"]) == 2
+    assert "textmesh4d models download" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="unknown config key"):
+        make_jobs(read_prompts(prompts), overrides=("static.stepz=1",))[0].config()
+
+
+def test_curve_svg_puts_the_values_on_the_plot():
+    svg = curve_svg("dynamic/total", [3.0, None, 1.0, float("nan"), 2.0], 108, 56, 100)
+    # x = 4 + 100 i / 4 over the 5 steps; y = 16 + 36 (3 - v) / 2 between the min and max
+    assert '<polyline points="4.0,16.0 54.0,52.0 104.0,34.0"/>' in svg
+    assert "1 … 3" in svg and "<title>dynamic/total: 3 steps" in svg
+    assert curve_svg("x", [None, float("nan")], 108, 56, 100) == ""
+    assert '<circle cx="4.0" cy="16.0" r="2.5"/>' in curve_svg("x", [5.0], 108, 56, 100)
+    # 1000 steps at most 10 points: every 100th, and the last one
+    long = curve_svg("x", [float(i) for i in range(1000)], 108, 56, 10)
+    points = long.split('points="')[1].split('"')[0].split()
+    assert len(points) == 11 and points[0] == "4.0,52.0" and points[-1] == "104.0,16.0"
+
+
+def test_status_table_lists_every_job_and_counts_them():
+    entries = [
+        ManifestEntry(job="a-s0-1", prompt="a", seed=0, status="done", wall_time_seconds=12.25),
+        ManifestEntry(job="b-s0-2", prompt="b", seed=0, status="failed", error="no faces"),
+        ManifestEntry(job="c-s0-3", prompt="c", seed=0),
+    ]
+    table = status_table(entries).splitlines()
+    assert table[0].split() == ["job", "status", "stage", "wall", "s", "peak", "MiB", "clip"] + [
+        "flipped",
+        "jitter",
+    ]
+    assert table[1].split()[:4] == ["a-s0-1", "done", "-", "12.2"]
+    assert "  b-s0-2: no faces" in table
+    assert table[-1] == "1 done, 1 failed, 0 running, 1 pending of 3 jobs"
+
+
+# --------------------------------------------------------------------------- on Ray
+@pytest.fixture(scope="module")
+def cluster():
+    """A local Ray cluster of 2 CPUs for this module; yields its address."""
+    import ray
+
+    temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths are limited
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        object_store_memory=128 * 2**20,
+        _temp_dir=temp,
+        # keep this driver's idle workers (and their imports) while a second driver runs
+        _system_config={"num_workers_soft_limit": 6},
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def prompt_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("prompts") / "four.jsonl"
+    path.write_text("".join(json.dumps(p) + "\n" for p in PROMPTS))
+    return path
+
+
+def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
+    return [
+        "batch",
+        str(prompts),
+        "--out",
+        str(out),
+        "--preset",
+        "cpu-tiny",
+        "--address",
+        address,
+        "--quiet",
+        *SETS,
+    ]
+
+
+@pytest.fixture(scope="module")
+def whole(cluster, prompt_file, tmp_path_factory):
+    """The four jobs run as one uninterrupted batch."""
+    out = tmp_path_factory.mktemp("batch") / "whole"
+    start = time.perf_counter()
+    assert main(batch_args(prompt_file, out, cluster)) == 0
+    return out, time.perf_counter() - start
+
+
+def _files(run_dir: Path) -> dict[str, tuple[str, int]]:
+    return {
+        str(p.relative_to(run_dir)): (
+            hashlib.sha256(p.read_bytes()).hexdigest(),
+            p.stat().st_mtime_ns,
+        )
+        for p in sorted(run_dir.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _same_results(a: Path, b: Path) -> None:
+    left, right = load_file(a / "result.safetensors"), load_file(b / "result.safetensors")
+    assert left.keys() == right.keys()
+    for key in left:
+        assert torch.equal(left[key], right[key]), (a.name, key)
+    assert (a / "animation.glb").read_bytes() == (b / "animation.glb").read_bytes()
+
+
+ON_RAY = pytest.mark.xdist_group("ray-batch")
+"""The Ray tests share the cluster and the uninterrupted batch: one xdist worker runs them."""
+
+
+@ON_RAY
+def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_file, cluster, capsys):
+    out, seconds = whole
+    entries = read_manifest(out)
+    assert [e.prompt for e in entries] == [p["prompt"] for p in PROMPTS]
+    assert [e.status for e in entries] == ["done"] * 4
+    for e in entries:
+        assert e.run_dir == e.job and e.error is None and e.stage == "done"
+        assert set(e.exports) == {"glb", "gif", "png"}
+        frames = 4
+        seq = read_sequence(out / e.exports["glb"])
+        assert seq.frames.shape[0] == frames and seq.frames.isfinite().all()
+        result = load_file(out / e.run_dir / "result.safetensors")
+        assert torch.allclose(seq.frames, result["frames"], atol=1e-5)
+        assert e.peak_memory["cpu_max_rss_bytes"] > 100 * 2**20
+        assert e.wall_time_seconds > 0 and e.attempt_seconds > 0
+        assert e.clip_score is None and "models download" in e.clip_reason
+        metrics = json.loads((out / e.run_dir / "metrics.json").read_text())
+        assert e.geometry["jitter"] == metrics["geometry"]["jitter_mean"]
+        assert e.geometry["flipped_fraction"] == metrics["geometry"]["flipped_fraction_mean"]
+    curves = json.loads((out / entries[1].run_dir / "metrics.json").read_text())["loss_curves"]
+    assert len(curves["dynamic/total"]) == 8  # the line's own set applies after the command's
+    # the same command again: every job is finished, nothing runs, nothing is rewritten
+    before = {e.job: _files(out / e.run_dir) for e in entries}
+    capsys.readouterr()
+    assert main(batch_args(prompt_file, out, cluster)) == 0
+    assert "4 done, 0 failed of 4 jobs" in capsys.readouterr().out
+    assert {e.job: _files(out / e.run_dir) for e in entries} == before
+    assert main(["batch", "--status", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert table.strip().endswith("4 done, 0 failed, 0 running, 0 pending of 4 jobs")
+    assert all(e.job in table for e in entries)
+    print(f"uninterrupted batch of 4: {seconds:.1f} s")
+
+
+@ON_RAY
+def test_sigkill_of_the_driver_then_the_same_command_finishes_the_batch(
+    whole, prompt_file, cluster, tmp_path
+):
+    reference, _ = whole
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    args = batch_args(prompt_file, out, cluster)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "textmesh4d", *args],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    done: list[ManifestEntry] = []
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not done:
+        if (out / "manifest.jsonl").exists():  # replaced atomically on every change
+            done = [e for e in read_manifest(out) if e.status == "done"]
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert done, err.decode()[-3000:]
+    assert proc.returncode == -signal.SIGKILL
+    # Ray stops the dead driver's tasks; wait until no run directory changes any more
+    snapshot = None
+    for _ in range(100):
+        now = {p.name: _files(p) for p in out.iterdir() if p.is_dir()}
+        if now == snapshot:
+            break
+        snapshot = now
+        time.sleep(1.0)
+    states = {e.job: run_state(out / e.run_dir) for e in read_manifest(out)}
+    interrupted = [
+        job
+        for job, state in states.items()
+        if state == "started" and (out / job / "checkpoints" / "latest.pt").is_file()
+    ]
+    assert interrupted, states  # the long job was stopped half-way, with its checkpoint
+    finished = {e.job: _files(out / e.run_dir) for e in done}
+
+    assert main(args) == 0  # the same command again
+    entries = read_manifest(out)
+    assert [e.status for e in entries] == ["done"] * 4
+    for job, files in finished.items():
+        assert _files(out / job) == files, job  # untouched: not recomputed, not rewritten
+    for job in interrupted:
+        assert "resuming at stage" in (out / job / "run.log").read_text()
+    for e in entries:
+        _same_results(reference / e.run_dir, out / e.run_dir)
+        a = json.loads((reference / e.run_dir / "metrics.json").read_text())["loss_curves"]
+        b = json.loads((out / e.run_dir / "metrics.json").read_text())["loss_curves"]
+        assert a == b, e.job
+
+
+@ON_RAY
+def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys):
+    (tmp_path / "bad.obj").write_text("garbage\nnot a mesh\n")
+    prompts = tmp_path / "meshes.jsonl"
+    prompts.write_text(
+        json.dumps({"prompt": "a box hopping", "mesh": str(CUBE)})
+        + "\n"
+        + json.dumps({"prompt": "a broken thing waving", "mesh": "bad.obj"})
+        + "\n"
+    )
+    out = tmp_path / "batch"
+    assert main(batch_args(prompts, out, cluster)) == 1
+    printed = capsys.readouterr().out
+    good, bad = read_manifest(out)
+    assert (good.status, good.kind, good.error) == ("done", "animate", None)
+    assert read_sequence(out / good.exports["glb"]).frames.shape[0] == 4
+    assert bad.status == "failed" and bad.kind == "animate"
+    assert bad.error == f"{tmp_path / 'bad.obj'}: no faces (not a mesh?)"
+    assert not (out / bad.run_dir).exists()  # refused before its run directory was made
+    assert "1 done, 1 failed of 2 jobs" in printed and bad.error in printed
+
+
+@ON_RAY
+def test_report_shows_one_entry_per_job_and_sorts_the_table(whole, tmp_path, capsys):
+    out, _ = whole
+    assert main(["report", str(out)]) == 0
+    assert "report.html" in capsys.readouterr().out
+    entries = read_manifest(out)
+    lines = (out / "report.csv").read_text().splitlines()
+    assert lines[0].split(",") == list(CSV_COLUMNS)
+    import csv
+
+    rows = list(csv.DictReader(lines))
+    assert [r["job"] for r in rows] == [e.job for e in entries]
+    for row, e in zip(rows, entries):
+        assert float(row["jitter"]) == e.geometry["jitter"]
+        assert float(row["wall_time_seconds"]) == e.wall_time_seconds
+        assert row["status"] == "done" and row["clip_score"] == ""
+    page = (out / "report.html").read_text()
+    assert page.count('<section class="entry"') == 4
+    assert 'src="http' not in page and "<script src" not in page  # nothing from a network
+    # one run directory makes a report of one entry, written inside it
+    single, _ = write_report(out / entries[0].run_dir)
+    assert single.read_text().count('<section class="entry"') == 1
+    if not CHROMIUM.exists():
+        pytest.skip("needs headless Chromium at /usr/bin/chromium (make browser)")
+    from playwright.sync_api import sync_playwright
+
+    problems: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            view = browser.new_page()
+            view.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            view.on("pageerror", lambda e: problems.append(str(e)))
+            view.goto((out / "report.html").as_uri())
+            view.wait_for_load_state("load")
+            assert view.locator("section.entry").count() == 4
+            shown = view.eval_on_selector_all("section.entry", "s => s.map(e => e.dataset.job)")
+            assert shown == [e.job for e in entries]
+            sizes = view.eval_on_selector_all("img", "s => s.map(i => i.naturalWidth)")
+            assert len(sizes) == 8 and min(sizes) > 0  # every preview and sheet loaded
+            assert view.locator("svg.curve").count() == 12
+            order = lambda: view.eval_on_selector_all(  # noqa: E731
+                "#summary tbody tr", "r => r.map(e => e.dataset.job)"
+            )
+            by_jitter = sorted(entries, key=lambda e: e.geometry["jitter"])
+            view.click("#summary th:has-text('jitter')")
+            assert order() == [e.job for e in by_jitter]
+            view.click("#summary th:has-text('jitter')")
+            assert order() == [e.job for e in reversed(by_jitter)]
+        finally:
+            browser.close()
+    assert problems == []
