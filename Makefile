@@ -37,7 +37,7 @@ demo: install
 	$(VENV)/bin/textmesh4d demo
 
 test: install-dev viewer browser
-	$(PY) -m pytest -n 2 -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q
 
 lint: install-dev
 	$(VENV)/bin/ruff check src tests benchmarks
