@@ -588,11 +588,18 @@ class LatentScoreDistillation(Guidance):
     # seam: a test overrides them on an instance to force given values (the public
     # implementations' stored t, ε and VAE posterior noise in tests/test_guidance_parity.py).
     def draw_posterior_noise(self, mean: Tensor) -> Tensor:
-        """ε (N,C,h,w) of the VAE posterior sample mean + std·ε: N(0, 1) from the generator."""
+        """ε (N,C,h,w) of the VAE posterior sample mean + std·ε: N(0, 1) from the generator.
+
+        Test seam: override on an instance to force a given ε (``mean`` gives the shape).
+        """
         return randn_like(mean, self.generator)
 
     def draw_timesteps_and_noise(self, latents: Tensor, progress: float) -> tuple[Tensor, Tensor]:
-        """t (B,) long and ε shaped as ``latents`` (B,...) for one step, t drawn first."""
+        """t (B,) long and ε shaped as ``latents`` (B,...) for one step, t drawn first.
+
+        Test seam: override on an instance to force given t and ε; the override also sees
+        the step's latents (tests/test_guidance_parity.py does both).
+        """
         t = sample_timesteps(
             self.distill.timesteps,
             progress,
