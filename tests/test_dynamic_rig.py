@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import pytest
 import torch
 
@@ -142,8 +144,12 @@ def test_a_rig_stage_restored_from_its_state_continues_exactly():
     first = build()
     for i in range(2):
         first.step(i)
+    # through the pipeline's checkpoint format: torch.save, read back with weights_only
+    buffer = io.BytesIO()
+    torch.save(first.state_dict(), buffer)
+    buffer.seek(0)
     second = build()
-    second.load_state_dict(first.state_dict())
+    second.load_state_dict(torch.load(buffer, weights_only=True))
     for i in range(2, 4):
         second.step(i)
     for a, b in zip(whole.parameters, second.parameters):
