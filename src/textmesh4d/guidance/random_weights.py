@@ -139,7 +139,9 @@ def materialize(
         module = build()
     module = module.to_empty(device="cpu")
     init_random_(module, torch.Generator().manual_seed(seed))
-    return module.to(device=device, dtype=dtype)
+    if dtype != torch.float32:  # diffusers' .to warns about any dtype given, even fp32
+        module = module.to(dtype=dtype)
+    return module.to(device=device)
 
 
 def unet_config(kind: TinyKind, folder: Path) -> dict:
