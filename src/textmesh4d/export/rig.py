@@ -57,8 +57,9 @@ class RigConfig:
     weight_smoothness: float = param(1e-4, ge=0.0)
     """Dem Bones' Laplacian smoothness of the weights over the mesh (``weightsSmooth``)."""
     threads: int = param(0, ge=0)
-    """OpenMP threads of the solver (0: the library's default, one per core). On a busy
-    machine 1 can be faster than the default."""
+    """OpenMP threads of the solver (0: leave its setting as it is: one per core, or
+    ``OMP_NUM_THREADS``, unless an earlier rig in the process set it). On a busy machine 1
+    can be faster than the default."""
 
 
 @dataclass
