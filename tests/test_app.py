@@ -77,8 +77,15 @@ def test_job_queue_runs_one_job_per_device_and_outlives_crashed_workers(tmp_path
         assert queue.get(other.id).status == "running"
         assert queue.live_runs() == {"crash", "error", "ok", "other"}
         _wait(lambda: all(queue.get(j.id).final for j in (crash, error, ok, other)), 30)
+        # a second job in the same run directory is judged by its own part of app.log
+        again = queue.submit(tmp_path / "error", ["crash"], "cpu", "resume")
+        waiting = queue.submit(tmp_path / "waiting", ["ok"], "cpu", "generate")
+        assert queue.stop(waiting.id) == "removed from the queue"
+        _wait(lambda: queue.get(again.id).final, 30)
     finally:
         queue.close()
+    assert queue.get(again.id).error.startswith("the worker process was killed by SIGKILL")
+    assert queue.get(waiting.id).status == "stopped" and queue.get(waiting.id).started is None
     assert [queue.get(j.id).status for j in (crash, error, ok)] == ["failed", "failed", "done"]
     assert queue.get(crash.id).returncode == -signal.SIGKILL
     assert queue.get(crash.id).error.startswith("the worker process was killed by SIGKILL")
@@ -87,10 +94,13 @@ def test_job_queue_runs_one_job_per_device_and_outlives_crashed_workers(tmp_path
     assert queue.get(crash.id).finished <= queue.get(error.id).started
     assert queue.get(error.id).finished <= queue.get(ok.id).started
     assert (tmp_path / "ok" / "app.log").read_text().startswith("started ok")
-    record = json.loads((tmp_path / "error" / "app.json").read_text())
-    assert record["status"] == "failed" and record["returncode"] == 2
-    line = job_line(tmp_path / "error", "failed")
-    assert line == "failed: guidance.scale=-1 is out of range (must be > 0)"
+    record = json.loads((tmp_path / "ok" / "app.json").read_text())
+    assert record["status"] == "done" and record["returncode"] == 0
+    record = json.loads((tmp_path / "error" / "app.json").read_text())  # the latest job's
+    assert record["status"] == "failed" and record["returncode"] == -signal.SIGKILL
+    assert job_line(tmp_path / "error", "failed").startswith(
+        "failed: the worker process was killed by SIGKILL (out of memory?); see "
+    )
 
 
 def test_progress_lines_and_run_status():
@@ -372,7 +382,7 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
             page.click("#animate")
             _wait(lambda: _value(page, "progress").startswith("failed"), 20, 0.1)
             error = _value(page, "progress")
-            assert error == "failed: notes.obj: no faces (not a mesh?) (nothing was queued)"
+            assert error == "failed: notes.obj: no faces (not a mesh?); nothing was queued"
             assert list((runs / "uploads").iterdir()) == []  # the bad upload is not kept
             _shot(page, "app-animate-error.png")
             page.close()

@@ -63,18 +63,23 @@ class Job:
     """The worker process while it runs."""
     stop_requested: bool = False
     """Stop was asked for (a non-zero exit then reads as stopped, not failed)."""
+    log_offset: int = 0
+    """Size of ``app.log`` when the worker started (earlier jobs of the run wrote the rest)."""
 
     @property
     def final(self) -> bool:
         return self.status in ("done", "failed", "stopped")
 
 
-def error_line(log: Path, returncode: int) -> str:
-    """The one-line reason a worker ended with ``returncode``, from its log."""
+def error_line(log: Path, returncode: int, offset: int = 0) -> str:
+    """The one-line reason a worker ended with ``returncode``, from its log after ``offset`` bytes."""
     try:
-        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+        with open(log, "rb") as fh:
+            fh.seek(offset)
+            text = fh.read().decode("utf-8", errors="replace")
     except OSError:
-        lines = []
+        text = ""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     said = [ln[len("error: ") :] for ln in lines if ln.startswith("error: ")]
     if said:
         return said[-1]
@@ -168,8 +173,12 @@ class JobQueue:
         """Ask running jobs to stop (checkpoints kept), wait a little, then end them."""
         self._closed.set()
         with self._lock:
+            for job in self._jobs.values():
+                if job.status == "queued":
+                    self._end(job, "stopped", "the app stopped before the job started")
             running = [j for j in self._jobs.values() if j.status == "running"]
             for job in running:
+                job.stop_requested = True
                 (job.run_dir / STOP_NAME).touch()
         deadline = time.monotonic() + wait_seconds
         for job in running:
@@ -220,6 +229,7 @@ class JobQueue:
         )
         (job.run_dir / STOP_NAME).unlink(missing_ok=True)
         log = open(job.run_dir / WORKER_LOG_NAME, "ab")  # noqa: SIM115 (the child holds it)
+        job.log_offset = log.tell()
         try:
             job.process = subprocess.Popen(
                 [*self.command, *job.argv],
@@ -243,13 +253,14 @@ class JobQueue:
             obj_zip(job.run_dir)  # the OBJ sequence download, made once here
             self._end(job, "done", None)
             return
-        if code == RunStopped.exit_code or job.stop_requested:
-            reason = error_line(job.run_dir / WORKER_LOG_NAME, code)
-            if code < 0:
-                reason = "stopped while loading the priors (no checkpoint yet)"
+        reason = error_line(job.run_dir / WORKER_LOG_NAME, code, job.log_offset)
+        if code == RunStopped.exit_code:
             self._end(job, "stopped", reason)
-            return
-        self._end(job, "failed", error_line(job.run_dir / WORKER_LOG_NAME, code))
+        elif job.stop_requested:
+            # ended before it reached a step (still loading, or the app closing)
+            self._end(job, "stopped", "ended before its next step; the last checkpoint is kept")
+        else:
+            self._end(job, "failed", reason)
 
     def _end(self, job: Job, status: str, error: str | None) -> None:
         job.status, job.error, job.finished, job.process = status, error, time.time(), None

@@ -131,7 +131,7 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         try:
             job = make()
         except TextMesh4DError as exc:
-            return [{}, *cleared(f"failed: {exc} (nothing was queued)")]
+            return [{}, *cleared(f"failed: {exc}; nothing was queued")]
         line = job_line(job.run_dir, job.status, queue.position(job.id), job.device)
         return [{"job": job.id}, *cleared(line)]
 
@@ -152,6 +152,8 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         if job is None:
             return [state, *(keep() for _ in range(7)), keep(), keep()]
         line = job_line(job.run_dir, job.status, queue.position(job.id), job.device)
+        if job.stop_requested and job.status == "running":
+            line = "stopping after this step: " + line.removeprefix("running: ")
         state = dict(state)
         shot = latest_preview(job.run_dir)
         preview = keep()
