@@ -218,6 +218,17 @@ def test_usd_skel_skins_to_the_rig_in_usd_core(tmp_path, suffix):
     binding = UsdSkel.BindingAPI(stage.GetPrimAtPath("/Root/Mesh"))
     assert binding.GetJointWeightsPrimvar().GetElementSize() == 3
     assert stage.GetTimeCodesPerSecond() == 12.0 and stage.GetEndTimeCode() == 3
+    # usd-core's own UsdSkel validators find nothing wrong
+    from pxr import UsdValidation
+
+    registry = UsdValidation.ValidationRegistry()
+    skel_checks = [
+        registry.GetOrLoadValidatorByName(m.name)
+        for m in registry.GetAllValidatorMetadata()
+        if m.name.startswith("usdSkelValidators:")
+    ]
+    assert len(skel_checks) >= 2
+    assert list(UsdValidation.ValidationContext(skel_checks).Validate(stage)) == []
     base = read_usd(path)  # the rest mesh with its UVs and texture
     assert torch.allclose(base.mesh.uvs[base.mesh.uv_faces], seq.mesh.uvs[seq.mesh.uv_faces])
     assert base.mesh.texture is not None and (tmp_path / "rig_texture.png").is_file()
