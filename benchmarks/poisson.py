@@ -16,6 +16,7 @@ process (so peak memory is per case) with the given number of threads.
     PYTHONPATH=src python benchmarks/poisson.py           # full table (about 5 minutes)
     PYTHONPATH=src python benchmarks/poisson.py --quick   # 10k faces, L = 1 and 16
     PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --json out.json
+    PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --repeats 7 --stat min --clock cpu
 """
 
 from __future__ import annotations
@@ -43,22 +44,27 @@ def _rss_mib() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def _timed(fn, repeats: int) -> float:
-    """Median seconds of ``repeats`` calls after one warm-up; one call when the warm-up took
-    over a second (long cases are stable and would dominate the run time)."""
+def _timed(fn, repeats: int, stat: str = "median", clock: str = "wall") -> float:
+    """Median (``stat="min"``: fastest) seconds of ``repeats`` calls after one warm-up; one
+    call when the warm-up took over a second (long cases are stable and would dominate the
+    run time). ``clock="cpu"``: the process's CPU time, which leaves out the time the
+    process waits for a core on a loaded machine (the work is single-threaded)."""
+    timer = time.process_time if clock == "cpu" else time.perf_counter
     start = time.perf_counter()
     fn()  # warm-up: first-call allocations and lazy initialization
     if time.perf_counter() - start > 1.0:
         repeats = 1
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = timer()
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        times.append(timer() - start)
+    return min(times) if stat == "min" else statistics.median(times)
 
 
-def _worker(method: str, target_faces: int, frames: int, repeats: int) -> dict:
+def _worker(
+    method: str, target_faces: int, frames: int, repeats: int, stat: str, clock: str
+) -> dict:
     import numpy as np
     import scipy.sparse
     import scipy.sparse.linalg
@@ -148,21 +154,31 @@ def _worker(method: str, target_faces: int, frames: int, repeats: int) -> dict:
 
     # Both methods see the same seeded inputs: equal checksums show they solve the same problem.
     result["checksum"] = float((forward().double() * grad_out.double()).sum())
-    result["forward_s"] = _timed(forward, repeats)
-    result["forward_backward_s"] = _timed(forward_backward, repeats)
+    result["forward_s"] = _timed(forward, repeats, stat, clock)
+    result["forward_backward_s"] = _timed(forward_backward, repeats, stat, clock)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     result["peak_mib"] = peak - baseline
     return result
 
 
-def _run_case(method: str, faces: int, frames: int, repeats: int, threads: int) -> dict:
+def _run_case(
+    method: str, faces: int, frames: int, repeats: int, threads: int, stat: str, clock: str
+) -> dict:
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = str(threads)
     src = str(Path(__file__).resolve().parents[1] / "src")
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     args = json.dumps(
-        {"method": method, "faces": faces, "frames": frames, "repeats": repeats, "threads": threads}
+        {
+            "method": method,
+            "faces": faces,
+            "frames": frames,
+            "repeats": repeats,
+            "threads": threads,
+            "stat": stat,
+            "clock": clock,
+        }
     )
     proc = subprocess.run(
         [sys.executable, __file__, "--worker", args],
@@ -207,6 +223,18 @@ def main(argv: list[str] | None = None) -> None:
         "--threads", type=int, default=1, help="threads per worker (BLAS, OpenMP, torch)"
     )
     parser.add_argument(
+        "--stat",
+        choices=("median", "min"),
+        default="median",
+        help="statistic of the timed runs (min: the fastest, steadier on a shared machine)",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall time, or the worker's CPU time (leaves out waits for a core)",
+    )
+    parser.add_argument(
         "--case",
         action="append",
         metavar="FACES:FRAMES",
@@ -220,7 +248,18 @@ def main(argv: list[str] | None = None) -> None:
         import torch
 
         torch.set_num_threads(spec["threads"])
-        print(json.dumps(_worker(spec["method"], spec["faces"], spec["frames"], spec["repeats"])))
+        print(
+            json.dumps(
+                _worker(
+                    spec["method"],
+                    spec["faces"],
+                    spec["frames"],
+                    spec["repeats"],
+                    spec.get("stat", "median"),
+                    spec.get("clock", "wall"),
+                )
+            )
+        )
         return
 
     from tqdm import tqdm
@@ -242,7 +281,7 @@ def main(argv: list[str] | None = None) -> None:
     for faces, frames in tqdm(cases, desc="poisson benchmark", unit="case"):
         rows.append(
             {
-                m: _run_case(m, faces, frames, repeats, args.threads)
+                m: _run_case(m, faces, frames, repeats, args.threads, args.stat, args.clock)
                 for m in ("batched", "reference")
             }
         )
@@ -254,12 +293,22 @@ def main(argv: list[str] | None = None) -> None:
                 f"warning: outputs differ at {r['batched']['faces']} faces: {r['checksum_rel_diff']:.2e}"
             )
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.threads} thread(s)/worker"
-    print(f"\n{machine}; median of {repeats} run(s) after one warm-up (1 run if over 1 s)\n")
+    print(
+        f"\n{machine}; {args.clock} time, {args.stat} of {repeats} run(s) after one warm-up"
+        " (1 run if over 1 s)\n"
+    )
     print(_table(rows))
     if args.json:
         write_json(
             args.json,
-            {"machine": machine, "repeats": repeats, "threads": args.threads, "cases": rows},
+            {
+                "machine": machine,
+                "repeats": repeats,
+                "threads": args.threads,
+                "stat": args.stat,
+                "clock": args.clock,
+                "cases": rows,
+            },
         )
 
 

@@ -221,6 +221,35 @@ def test_auto_falls_back_to_scipy_without_cholespy(monkeypatch):
         PoissonSolver(v, f, backend="cholespy")
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_compiled_cpu_kernels_equal_the_sparse_products_forward_and_backward(monkeypatch, backend):
+    v, f = _two_spheres()
+    g = torch.Generator().manual_seed(3)
+    jac = torch.randn(3, len(f), 3, 3, dtype=torch.float64, generator=g)
+    grad = torch.randn(3, len(v), 3, dtype=torch.float64, generator=g)
+    results = []
+    for compiled in (True, False):
+        if not compiled:  # without numba: the SciPy sparse products
+            monkeypatch.setitem(sys.modules, "textmesh4d.geometry.poisson_kernels", None)
+        solver = PoissonSolver(v, f, backend=backend)
+        assert (solver._kernels is not None) == compiled
+        j = jac.clone().requires_grad_()
+        out = solver.solve(j)
+        out.backward(grad)
+        results.append((out.detach(), j.grad))
+    (out_a, grad_a), (out_b, grad_b) = results
+    torch.testing.assert_close(out_a, out_b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(grad_a, grad_b, rtol=0, atol=1e-12)
+
+
+def test_half_precision_jacobians_take_the_sparse_products():
+    v, f = prim.icosphere(2)
+    solver = PoissonSolver(v, f)
+    out = solver.solve(_identity(len(f), dtype=torch.float16))
+    assert out.dtype == torch.float16
+    assert (out.float() - v).abs().max() < 2e-2
+
+
 def test_isolated_vertex_keeps_its_rest_position():
     v, f = prim.icosphere(2)
     v = torch.cat([v, torch.tensor([[5.0, 5.0, 5.0]])])

@@ -32,14 +32,20 @@ Conventions
 Backends: ``cholespy`` (sparse Cholesky, CPU and CUDA tensors) and ``scipy`` (SuperLU in
 symmetric mode, on the CPU; CUDA inputs are copied to the CPU and back). ``auto`` uses
 cholespy when it is installed and falls back to scipy, with a warning, if it fails. The
-fixed sparse products (GᵀM and MG) run in SciPy on the CPU, one field at a time, and as
-torch CSR products elsewhere.
+fixed products GᵀM J and MG y run, for float32/float64 CPU tensors when numba imports, in
+the compiled kernels of :mod:`textmesh4d.geometry.poisson_kernels`: one pass per field batch
+straight between the callers' tensors and the solve's (V, 3N) float64 columns, together with
+the centring. Otherwise they run in SciPy on the CPU, one field at a time, and as torch CSR
+products elsewhere.
 """
 
 from __future__ import annotations
 
+import importlib
+import threading
 import warnings
 import weakref
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -88,6 +94,12 @@ class _CholespyFactor:
             x[:, start : start + step] = out
         return x
 
+    def solve_into(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """A⁻¹ b for C-contiguous float64 NumPy arrays b, x (n,K) (CPU factor), written to and
+        returned as x."""
+        self._box[0].solve(b, x)
+        return x
+
 
 class _ScipyFactor:
     """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots, AᵀA+A ordering)."""
@@ -107,6 +119,11 @@ class _ScipyFactor:
         """x (n,K) with A x = b for b (n,K) float64 on any device."""
         x = self._lu.solve(np.ascontiguousarray(b.cpu().numpy()))
         return torch.from_numpy(np.ascontiguousarray(x)).to(b.device)
+
+    def solve_into(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """A⁻¹ b for float64 NumPy arrays b, x (n,K), written to and returned as x."""
+        x[...] = self._lu.solve(b)
+        return x
 
 
 class _SparseMatrix:
@@ -160,6 +177,15 @@ class _PoissonFunction(torch.autograd.Function):
         ctx.solver = solver
         num = jac.shape[0]
         num_vertices = solver.num_vertices
+        if solver._compiled(jac.dtype):
+            k, jac_np = solver._kernel_arrays, jac.detach().contiguous().numpy()
+            out = _host_empty((num, num_vertices, 3), jac.dtype)
+            with solver._lock:
+                b, x = solver._scratch(3 * num)
+                solver._kernels.divergence(jac_np, k.faces, k.weighted, k.pinned, b)
+                x = solver._factor.solve_into(b, x)
+                solver._kernels.centred_output(x, k.labels, k.weights, k.centroids, out.numpy())
+            return out
         b = solver._divergence.apply_rows(jac.reshape(num, -1), torch.float64)  # (N, 3V)
         b = b.view(num, num_vertices, 3).transpose(0, 1).reshape(num_vertices, 3 * num)
         x = solver._solve_pinned(b)
@@ -173,6 +199,17 @@ class _PoissonFunction(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None]:
         solver = ctx.solver
         num, num_vertices = grad_out.shape[:2]
+        if solver._compiled(grad_out.dtype):
+            k, grad_np = solver._kernel_arrays, grad_out.contiguous().numpy()
+            grad_jac = _host_empty((num, solver.num_faces, 3, 3), grad_out.dtype)
+            with solver._lock:
+                g, y = solver._scratch(3 * num)
+                solver._kernels.centred_adjoint(
+                    grad_np, k.labels, k.weights, solver.num_components, k.pinned, g
+                )
+                y = solver._factor.solve_into(g, y)
+                solver._kernels.weighted_gradient(y, k.faces, k.weighted, grad_jac.numpy())
+            return grad_jac, None
         g = torch.empty(num_vertices, num, 3, dtype=torch.float64, device=grad_out.device)
         g = g.copy_(grad_out.transpose(0, 1)).view(num_vertices, 3 * num)
         g = g - solver._weights[:, None] * solver._component_sum(g)[solver.component_labels]
@@ -277,6 +314,21 @@ class PoissonSolver:
             jac_idx, vert_idx, weighted, (9 * len(faces), 3 * num_vertices)
         )
 
+        # CPU tensors with numba: compiled kernels for the fixed products and the centring,
+        # between the callers' tensors and two reused float64 buffers.
+        self._kernels = _cpu_kernels() if self.device.type == "cpu" else None
+        self._lock = threading.Lock()
+        self._buffers: tuple[np.ndarray, np.ndarray] | None = None
+        if self._kernels is not None:
+            self._kernel_arrays = _KernelArrays(
+                faces=faces.numpy(),
+                weighted=(areas[:, None, None] * grads).numpy(),
+                pinned=self._pinned.numpy(),
+                labels=labels.numpy(),
+                weights=self._weights.numpy(),
+                centroids=self._rest_centroids.numpy(),
+            )
+
     @property
     def num_vertices(self) -> int:
         return self.vertices.shape[0]
@@ -326,6 +378,19 @@ class PoissonSolver:
                 f"input is on {x.device} but the Poisson solver was built on {self.device}"
             )
 
+    def _compiled(self, dtype: torch.dtype) -> bool:
+        """Whether the compiled CPU kernels take tensors of ``dtype`` (float32 and float64)."""
+        return self._kernels is not None and dtype in (torch.float32, torch.float64)
+
+    def _scratch(self, cols: int) -> tuple[np.ndarray, np.ndarray]:
+        """Two float64 (V, cols) buffers, kept for the next call with as many columns."""
+        if self._buffers is None or self._buffers[0].shape[1] != cols:
+            self._buffers = (
+                np.empty((self.num_vertices, cols)),
+                np.empty((self.num_vertices, cols)),
+            )
+        return self._buffers
+
     def _solve_pinned(self, b: Tensor) -> Tensor:
         """K⁻¹ Z b for b (V,K) float64: pinned rows of b are zeroed, so they solve to 0."""
         return self._factor.solve(b.index_fill(0, self._pinned, 0.0))
@@ -338,6 +403,39 @@ class PoissonSolver:
     def _component_mean(self, x: Tensor) -> Tensor:
         """Area-weighted component centroid of x (V,K), broadcast back to (V,K)."""
         return self._component_sum(self._weights[:, None] * x)[self.component_labels]
+
+
+@dataclass(frozen=True)
+class _KernelArrays:
+    """The rest mesh's arrays that the CPU kernels read (NumPy views of the solver's tensors)."""
+
+    faces: np.ndarray
+    """(F,3) int64 corner indices."""
+    weighted: np.ndarray
+    """(F,3,3) float64: face area times the gradient of corner i's hat function, [f, i, k]."""
+    pinned: np.ndarray
+    """(C,) int64: the pinned vertex of each component."""
+    labels: np.ndarray
+    """(V,) int64 component of each vertex."""
+    weights: np.ndarray
+    """(V,) float64 centroid weights, summing to 1 per component."""
+    centroids: np.ndarray
+    """(C,3) float64 rest centroids."""
+
+
+def _host_empty(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    """An uninitialized CPU tensor in NumPy's memory: NumPy asks Linux for 2 MiB pages for
+    large arrays (madvise), so first writing a 40 MB gradient costs about 5 ms instead of
+    the 25 ms of its 4 KiB page faults in torch's own allocation."""
+    return torch.from_numpy(np.empty(shape, dtype=torch.empty(0, dtype=dtype).numpy().dtype))
+
+
+def _cpu_kernels():
+    """The module of compiled CPU kernels, or None when numba does not import."""
+    try:
+        return importlib.import_module("textmesh4d.geometry.poisson_kernels")
+    except ImportError:
+        return None
 
 
 def _validated(vertices, faces) -> tuple[Tensor, Tensor]:
