@@ -103,7 +103,7 @@ def test_job_queue_runs_one_job_per_device_and_outlives_crashed_workers(tmp_path
     )
 
 
-def test_progress_lines_and_run_status():
+def test_progress_lines_and_run_status(tmp_path):
     progress = {
         "state": "running",
         "stage": "static",
@@ -123,6 +123,14 @@ def test_progress_lines_and_run_status():
     finished = describe_progress({**progress, "phase": "done", "remaining_seconds": None}, 1000.0)
     assert finished.startswith("running: static finished step 3/8") and "done" not in finished
     assert describe_progress(None) == "starting: loading the priors"
+    # a resumed run's old progress.json is not shown as the new execution's
+    run = tmp_path / "resumed"
+    run.mkdir()
+    (run / "progress.json").write_text(json.dumps({**progress, "updated": 1000.0}))
+    write_job(run, status="running", started=1001.0)
+    assert job_line(run, "running") == "starting: loading the priors"
+    write_job(run, started=999.0)
+    assert job_line(run, "running").startswith("running: static neus step 3/8 | loss 0.5")
     assert "done" not in describe_progress({**progress, "state": "done"})
     assert error_line(Path("/nonexistent/app.log"), 3).startswith(
         "the worker process exited with code 3 (no output)"

@@ -185,7 +185,10 @@ def job_line(run_dir: Path, status: str, position: int | None = None, device: st
         place = f"place {position} in the queue" if position else "in the queue"
         return f"queued: {place} for {device or 'the device'}"
     if status == "running":
-        return describe_progress(read_progress(run_dir))
+        progress = read_progress(run_dir)
+        if progress and float(progress.get("updated", 0.0)) < float(job.get("started") or 0.0):
+            progress = None  # an earlier execution's (a resume still loading)
+        return describe_progress(progress)
     if status == "done":
         progress = read_progress(run_dir) or {}
         return f"done: {run_dir.name} in {_duration(progress.get('elapsed_seconds'))}"
