@@ -314,6 +314,13 @@ def test_rig_command_from_a_run_directory(tmp_path, capsys):
         == 0
     )
     assert json.loads(capsys.readouterr().out)["bones"] == 3
+    # an OBJ folder: frame 0 is the rest pose, so the rig reproduces it exactly
+    frames = write_obj_sequence(MeshSequence(scene.mesh, scene.gt_frames), tmp_path / "frames")
+    obj_out = tmp_path / "from obj" / "bird.usdc"
+    assert main(["rig", str(frames), "--out", str(obj_out), "--bones", "3", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["error"]["max_per_frame"][0] < 1e-6 and summary["error"]["max"] < 1e-3
+    assert np.abs(read_usd_skel(obj_out) - scene.gt_frames.numpy()).max() < 1e-5
 
 
 def test_rig_command_bad_inputs_are_one_line(tmp_path, capsys):
