@@ -1,7 +1,7 @@
 """``textmesh4d batch`` on a local Ray cluster (2 CPUs, started here) and ``textmesh4d report``.
 
 The jobs are cpu-tiny runs made tiny through ``--set`` (2 NeuS steps, 1 refinement step,
-2 dynamic steps; one job 8 dynamic steps so that it is still running when another one has
+2 dynamic steps; one job 12 dynamic steps so that it is still running when another one has
 finished). The Ray tests share one cluster and one uninterrupted batch, and run in one xdist
 worker (``xdist_group``; ``make test`` passes ``--dist loadgroup``).
 """
@@ -53,7 +53,7 @@ TINY = [
 SETS = [a for o in TINY for a in ("--set", o)]
 PROMPTS = [
     {"prompt": "a cat walking"},
-    {"prompt": "a dog running", "set": ["dynamic.steps=8"]},
+    {"prompt": "a dog running", "set": ["dynamic.steps=12"]},
     {"prompt": "a bird flapping its wings"},
     {"prompt": "a fish swimming"},
 ]
@@ -150,6 +150,17 @@ def test_missing_weights_stop_the_batch_before_any_job(tmp_path, monkeypatch, ca
         make_jobs(read_prompts(prompts), overrides=("static.stepz=1",))[0].config()
 
 
+def test_a_folder_that_is_not_a_batch_needs_force(tmp_path, capsys):
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main(["batch", str(prompts), "--out", str(out), "--preset", "cpu-tiny"]) == 2
+    assert "holds no manifest.jsonl; pass --force" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
 def test_curve_svg_puts_the_values_on_the_plot():
     svg = curve_svg("dynamic/total", [3.0, None, 1.0, float("nan"), 2.0], 108, 56, 100)
     # x = 4 + 100 i / 4 over the 5 steps; y = 16 + 36 (3 - v) / 2 between the min and max
@@ -190,6 +201,7 @@ def cluster():
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,
+        configure_logging=False,  # Ray's handler would outlive pytest's captured stderr
         object_store_memory=128 * 2**20,
         _temp_dir=temp,
         # keep this driver's idle workers (and their imports) while a second driver runs
@@ -277,7 +289,7 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
         assert e.geometry["jitter"] == metrics["geometry"]["jitter_mean"]
         assert e.geometry["flipped_fraction"] == metrics["geometry"]["flipped_fraction_mean"]
     curves = json.loads((out / entries[1].run_dir / "metrics.json").read_text())["loss_curves"]
-    assert len(curves["dynamic/total"]) == 8  # the line's own set applies after the command's
+    assert len(curves["dynamic/total"]) == 12  # the line's own set applies after the command's
     # the same command again: every job is finished, nothing runs, nothing is rewritten
     before = {e.job: _files(out / e.run_dir) for e in entries}
     capsys.readouterr()
@@ -313,7 +325,8 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_the_batch(
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     _, err = proc.communicate()
-    assert done, err.decode()[-3000:]
+    errors = [e.error for e in read_manifest(out)] if (out / "manifest.jsonl").exists() else []
+    assert done, (proc.returncode, errors, err.decode()[-3000:])
     assert proc.returncode == -signal.SIGKILL
     # Ray stops the dead driver's tasks; wait until no run directory changes any more
     snapshot = None
@@ -366,6 +379,13 @@ def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys):
     assert bad.error == f"{tmp_path / 'bad.obj'}: no faces (not a mesh?)"
     assert not (out / bad.run_dir).exists()  # refused before its run directory was made
     assert "1 done, 1 failed of 2 jobs" in printed and bad.error in printed
+    # --force runs every job again, the finished one too, to the same result
+    result = out / good.run_dir / "result.safetensors"
+    first, stamp = load_file(result), result.stat().st_mtime_ns
+    assert main([*batch_args(prompts, out, cluster), "--force"]) == 1
+    assert result.stat().st_mtime_ns != stamp
+    again = load_file(result)
+    assert all(torch.equal(first[k], again[k]) for k in first) and first.keys() == again.keys()
 
 
 @ON_RAY

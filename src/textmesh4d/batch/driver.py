@@ -174,8 +174,7 @@ def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEn
         run = out / job.name
         state = run_state(run)
         if force:
-            for name in ("config.json", "metrics.json", "checkpoints/latest.pt"):
-                (run / name).unlink(missing_ok=True)
+            pass  # every job starts again (run_batch forgets its run once the checks passed)
         elif state == "done":
             previous = old.get(job.name)
             if previous is not None:
@@ -301,6 +300,10 @@ def run_batch(
         task = ray.remote(execute_job).options(
             num_cpus=cpus, num_gpus=gpus, max_retries=config.max_retries
         )
+        if config.force:
+            for i in todo:  # the task starts a run whose config.json is gone from its beginning
+                for name in ("config.json", "metrics.json", "checkpoints/latest.pt"):
+                    (out / entries[i].run_dir / name).unlink(missing_ok=True)
         seen = {i: _mtime(out / entries[i].run_dir) for i in todo}
         refs = {task.remote(configs[i], str(out / entries[i].run_dir)): i for i in todo}
         _drive(refs, entries, seen, out, config, progress, command)

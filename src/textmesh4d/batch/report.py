@@ -317,9 +317,10 @@ table { border-collapse: collapse; }
 .entry { border-top: 1px solid #bbb; margin-top: 1.5em; padding-top: .5em; }
 .meta { color: #666; } .error { color: #b00020; } .note { color: #8a6d00; }
 .media { display: flex; gap: 1em; flex-wrap: wrap; }
-.media img, .media video { max-height: 320px; image-rendering: pixelated; }
+.media img, .media video { height: 200px; width: auto; image-rendering: pixelated; }
 figure { margin: 0; } figcaption { color: #666; font-size: 12px; }
-.metrics th { text-align: left; font-weight: normal; color: #555; padding-right: 1em; }
+.metrics th { text-align: left; font-weight: normal; color: #555; padding-right: 1em;
+  white-space: nowrap; }
 .curves { display: flex; gap: .5em; flex-wrap: wrap; margin-top: .5em; }
 .curve { border: 1px solid #ddd; background: #fafafa; }
 .curve text { font-size: 10px; fill: #555; }
