@@ -286,6 +286,24 @@ def test_repairs_counted_and_attributes_remapped(tmp_path):
     assert len(m.uvs) == 6
 
 
+def test_own_obj_parser_keeps_seams_welded_where_trimesh_splits_them(tmp_path):
+    """Why OBJ files have a parser of their own: the seamed cube as stored (shared ``v``,
+    separate ``vt`` per corner) stays one welded surface even with ``process=False``, while
+    trimesh's reader makes a vertex per (v, vt) pair."""
+    v, f, uv, ft, _ = _seamed_cube()
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+    lines += [f"vt {a:.9g} {b:.9g}" for a, b in uv]
+    lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f + 1, ft + 1)]
+    path = _write(tmp_path / "seamed.obj", "\n".join(lines) + "\n")
+    m = load_mesh(path, process=False)
+    assert (m.num_vertices, m.num_faces, len(m.uvs)) == (98, 192, 125)
+    np.testing.assert_array_equal(m.faces.numpy(), f)
+    np.testing.assert_array_equal(m.uv_faces.numpy(), ft)
+    assert m.report.components == 1 and m.report.boundary_loops == 0
+    split = trimesh.load(path, force="mesh", process=False)
+    assert len(split.vertices) > 98  # cut at the seams
+
+
 def test_process_false_keeps_the_file_as_stored(tmp_path):
     text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 0 0\nv 9 9 9\nf 1 2 3\nf 1 4 3\nf 1 1 2\n"
     m = _load_quiet(_write(tmp_path / "p.obj", text), process=False)
