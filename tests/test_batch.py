@@ -286,6 +286,7 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
         assert e.wall_time_seconds > 0 and e.attempt_seconds > 0
         assert e.clip_score is None and "models download" in e.clip_reason
         metrics = json.loads((out / e.run_dir / "metrics.json").read_text())
+        assert e.peak_memory["cpu_max_rss_bytes"] == metrics["peak_memory"]["cpu_max_rss_bytes"]
         assert e.geometry["jitter"] == metrics["geometry"]["jitter_mean"]
         assert e.geometry["flipped_fraction"] == metrics["geometry"]["flipped_fraction_mean"]
     curves = json.loads((out / entries[1].run_dir / "metrics.json").read_text())["loss_curves"]

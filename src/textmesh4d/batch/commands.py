@@ -30,7 +30,12 @@ def batch_command(
         ),
     ] = None,
     preset: Annotated[
-        str, typer.Option("--preset", help="paper (GPU, published weights) or cpu-tiny.")
+        str,
+        typer.Option(
+            "--preset",
+            help="The pipeline preset of every job: paper (GPU, published weights), "
+            "paper-lowvram, paper-rehearsal or cpu-tiny (docs/pipeline.md).",
+        ),
     ] = "paper",
     seeds: Annotated[
         str, typer.Option("--seeds", help="Seeds, e.g. 0,1,2: each prompt runs with each.")

@@ -24,7 +24,6 @@ import dataclasses
 import json
 import logging
 import os
-import resource
 import sys
 import time
 import traceback
@@ -82,7 +81,8 @@ def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
     """Run one job in a Ray worker: resume a started run, start a new one, skip a finished one.
 
     ``config`` is the job's resolved PipelineConfig as a dict. Returns status (done/failed),
-    error (one line), attempt_seconds, peak_memory and node. The project's errors and any
+    error (one line), attempt_seconds, peak_memory (the task's own measurement, which the
+    manifest keeps where the run's metrics.json has none) and node. The project's errors and any
     other exception become a failed status (the traceback of the latter goes to run.log).
     """
     import ray
@@ -92,12 +92,13 @@ def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
     import torch
 
     from textmesh4d.config import from_dict
+    from textmesh4d.memory import peak_rss_mib, reset_peak_rss
     from textmesh4d.pipeline import PipelineConfig, generate, resume
 
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-    _reset_peak_rss()
+    reset_peak_rss()  # a worker runs many tasks: the peak is this job's
     start = time.perf_counter()
     status, error = "done", None
     try:
@@ -113,7 +114,7 @@ def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
         if Path(run_dir).is_dir():
             with open(Path(run_dir) / "run.log", "a", encoding="utf-8") as f:
                 f.write(traceback.format_exc())
-    peak = {"cpu_max_rss_bytes": _peak_rss()}
+    peak = {"cpu_max_rss_bytes": int(peak_rss_mib() * 2**20)}
     if cuda:
         peak["cuda_max_allocated_bytes"] = int(torch.cuda.max_memory_allocated())
         torch.cuda.empty_cache()
@@ -124,26 +125,6 @@ def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
         "peak_memory": peak,
         "node": ray.util.get_node_ip_address(),
     }
-
-
-def _reset_peak_rss() -> None:
-    # a worker runs many tasks: reset the kernel's high-water mark so the peak is this job's
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
-
-def _peak_rss() -> int:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def one_line(text: str) -> str:
@@ -178,8 +159,7 @@ def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEn
         elif state == "done":
             previous = old.get(job.name)
             if previous is not None:
-                entry.peak_memory, entry.node = previous.peak_memory, previous.node
-                entry.attempt_seconds = previous.attempt_seconds
+                entry.node, entry.attempt_seconds = previous.node, previous.attempt_seconds
             entry = summarize_run(dataclasses.replace(entry, status="done"), out)
         elif state == "started":
             saved = json.loads((run / "config.json").read_text(encoding="utf-8"))

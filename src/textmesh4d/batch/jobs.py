@@ -80,7 +80,7 @@ class Job:
     seed: int
     """Seed of every random draw of the run."""
     preset: str = "paper"
-    """Pipeline preset (paper or cpu-tiny)."""
+    """Pipeline preset (a name of ``pipeline.PIPELINE_PRESETS``)."""
     frames: int | None = None
     """Number of frames (None: the preset's)."""
     mesh: str | None = None

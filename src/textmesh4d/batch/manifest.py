@@ -53,8 +53,9 @@ class ManifestEntry:
     attempt_seconds: float | None = None
     """Wall time of the task that last ran the job, as the task measured it."""
     peak_memory: dict[str, int] | None = None
-    """Peak memory of the job's last attempt: ``cpu_max_rss_bytes`` (the task's peak resident
-    set) and, on a GPU, ``cuda_max_allocated_bytes``."""
+    """Peak memory of the job's last attempt: ``cpu_max_rss_bytes`` and, on a GPU,
+    ``cuda_max_allocated_bytes``, from the run's metrics.json (the pipeline's peaks), else as
+    the task measured them (a job that failed before its run wrote metrics)."""
     clip_score: float | None = None
     """CLIP score of the renders against the prompt (None when not computed)."""
     clip_reason: str | None = None
@@ -113,8 +114,8 @@ def read_metrics(run_dir: str | Path) -> dict[str, Any] | None:
 
 
 def summarize_run(entry: ManifestEntry, batch_dir: str | Path) -> ManifestEntry:
-    """``entry`` with what its run directory's metrics say: stage, exports, wall time, CLIP,
-    geometry (the peak memory when the entry has none)."""
+    """``entry`` with what its run directory's metrics say: stage, exports, wall time, peak
+    memory, CLIP, geometry (fields the metrics lack keep the entry's values)."""
     batch_dir = Path(batch_dir)
     metrics = read_metrics(batch_dir / entry.run_dir)
     if metrics is None:
@@ -122,8 +123,14 @@ def summarize_run(entry: ManifestEntry, batch_dir: str | Path) -> ManifestEntry:
     out = dataclasses.replace(entry, stage=metrics.get("stage"))
     wall = metrics.get("wall_time_seconds") or {}
     out.wall_time_seconds = float(sum(wall.values())) if wall else None
-    if out.peak_memory is None and metrics.get("peak_memory"):
-        out.peak_memory = dict(metrics["peak_memory"])
+    peak = metrics.get("peak_memory")
+    if isinstance(peak, dict):  # the run's own peaks, when it recorded them
+        numbers = {
+            k: int(v)
+            for k, v in peak.items()
+            if k.endswith("_bytes") and isinstance(v, int | float)
+        }
+        out.peak_memory = numbers or out.peak_memory
     exports = metrics.get("exports") or {}
     out.exports = {k: str(Path(entry.run_dir) / v) for k, v in exports.items()}
     clip = metrics.get("clip")
