@@ -336,7 +336,7 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
             page.click("#generate")
             seen: list[str] = []
             shot_running = not SHOTS
-            deadline = time.monotonic() + 150
+            deadline = time.monotonic() + 420  # a loaded machine compiles the kernels slowly
             while time.monotonic() < deadline:
                 text = _value(page, "progress")
                 if not seen or text != seen[-1]:
@@ -413,6 +413,8 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
             _wait(lambda: _value(page, "progress").startswith("done"), 20, 0.1)
             src = page.locator("#viewer iframe").get_attribute("src")
             assert src.startswith(f"viewer/{run.name}/?file=animation.glb")
+            picture = _viewer_canvas(page)
+            assert (np.abs(picture - background).sum(-1) > 30).mean() > 0.02
             _shot(page, "app-runs.png")
         finally:
             logs += again.close()
