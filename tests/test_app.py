@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -161,7 +162,7 @@ def test_list_runs_newest_first_with_status(tmp_path):
 def test_requests_are_checked_before_anything_is_queued(tmp_path, monkeypatch):
     from textmesh4d.app.config import AppConfig
     from textmesh4d.app.submit import Submitter
-    from textmesh4d.errors import ConfigError, ModelNotAvailableError
+    from textmesh4d.errors import ConfigError, MeshError, ModelNotAvailableError
 
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-cache"))
     queue = JobQueue(1, command=[sys.executable, "-c", FAKE_WORKER], poll_seconds=0.02)
@@ -194,6 +195,19 @@ def test_requests_are_checked_before_anything_is_queued(tmp_path, monkeypatch):
         assert again.argv == ["generate", "--resume", str(stopped), "--quiet"]
         with pytest.raises(ConfigError, match="not a run directory"):
             submit.resume("../elsewhere")
+        # uploads: only mesh types, within the size limit, stored under generated names
+        upload = tmp_path / "big.obj"
+        upload.write_bytes(b"v 0 0 0\n" * 2000)
+        small = Submitter(AppConfig(runs=str(runs), max_upload_mb=0.01), queue)
+        with pytest.raises(
+            MeshError, match=r"^big.obj: 0.016 MB is over the upload limit of 0.01 MB"
+        ):
+            small.store_upload(upload)
+        with pytest.raises(MeshError, match=r"^notes.txt: not a mesh file Animate accepts"):
+            submit.store_upload(upload, "notes.txt")
+        stored = submit.store_upload(upload, "My Mesh.OBJ")
+        assert stored.parent == runs / "uploads" and re.fullmatch(r"[0-9a-f]{32}\.obj", stored.name)
+        assert stored.read_bytes() == upload.read_bytes()
     finally:
         queue.close()
 

@@ -117,7 +117,7 @@ class Submitter:
         size = upload.stat().st_size
         if size > self.config.max_upload_mb * 1e6:
             raise MeshError(
-                f"{name}: {size / 1e6:.1f} MB is over the upload limit of "
+                f"{name}: {size / 1e6:.3g} MB is over the upload limit of "
                 f"{self.config.max_upload_mb:g} MB (textmesh4d app --max-upload-mb)"
             )
         folder = self.runs / UPLOADS_DIR
