@@ -17,6 +17,11 @@ process (so peak memory is per case) with the given number of threads.
     PYTHONPATH=src python benchmarks/poisson.py --quick   # 10k faces, L = 1 and 16
     PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --json out.json
     PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --repeats 7 --stat min --clock cpu
+    PYTHONPATH=src python benchmarks/poisson.py --quick --device cuda   # ours on CUDA tensors
+
+``--device cuda`` runs our solver on CUDA tensors (cholespy's CUDA solver; the reference
+stays SciPy on the CPU), timed in wall time after a synchronize, and adds ``cuda_peak_mib``
+(``torch.cuda.max_memory_allocated``) to our rows.
 """
 
 from __future__ import annotations
@@ -63,7 +68,13 @@ def _timed(fn, repeats: int, stat: str = "median", clock: str = "wall") -> float
 
 
 def _worker(
-    method: str, target_faces: int, frames: int, repeats: int, stat: str, clock: str
+    method: str,
+    target_faces: int,
+    frames: int,
+    repeats: int,
+    stat: str,
+    clock: str,
+    device: str = "cpu",
 ) -> dict:
     import numpy as np
     import scipy.sparse
@@ -78,20 +89,32 @@ def _worker(
     jac = torch.eye(3) + 0.1 * torch.randn(frames, num_faces, 3, 3)
     grad_out = torch.randn(frames, num_vertices, 3)
     baseline = _rss_mib()
+    on_cuda = torch.device(device).type == "cuda"
+    clock = "wall" if on_cuda else clock  # GPU work is not the process's CPU time
+
+    def sync():
+        if on_cuda:
+            torch.cuda.synchronize()
+
     result = {"method": method, "faces": num_faces, "vertices": num_vertices, "frames": frames}
 
     if method == "batched":
+        vertices, faces, jac, grad_out = (t.to(device) for t in (vertices, faces, jac, grad_out))
         start = time.perf_counter()
         solver = PoissonSolver(vertices, faces)
+        sync()
         result["setup_s"] = time.perf_counter() - start
-        result["backend"] = solver.backend
+        result["backend"] = solver.backend + (f" on {device}" if on_cuda else "")
 
         def forward():
-            return solver.solve(jac.requires_grad_())
+            out = solver.solve(jac.requires_grad_())
+            sync()
+            return out
 
         def forward_backward():
             j = jac.detach().requires_grad_()
             solver.solve(j).backward(grad_out)
+            sync()
             return j.grad
 
     else:
@@ -158,11 +181,20 @@ def _worker(
     result["forward_backward_s"] = _timed(forward_backward, repeats, stat, clock)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     result["peak_mib"] = peak - baseline
+    if on_cuda:
+        result["cuda_peak_mib"] = torch.cuda.max_memory_allocated() / 2**20
     return result
 
 
 def _run_case(
-    method: str, faces: int, frames: int, repeats: int, threads: int, stat: str, clock: str
+    method: str,
+    faces: int,
+    frames: int,
+    repeats: int,
+    threads: int,
+    stat: str,
+    clock: str,
+    device: str = "cpu",
 ) -> dict:
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -178,6 +210,7 @@ def _run_case(
             "threads": threads,
             "stat": stat,
             "clock": clock,
+            "device": device,
         }
     )
     proc = subprocess.run(
@@ -240,6 +273,9 @@ def main(argv: list[str] | None = None) -> None:
         metavar="FACES:FRAMES",
         help=f"run only this case (repeatable); FACES one of {sorted(MESHES)}",
     )
+    parser.add_argument(
+        "--device", default="cpu", help="device of our solver (cpu, cuda); the reference is SciPy"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
@@ -257,6 +293,7 @@ def main(argv: list[str] | None = None) -> None:
                     spec["repeats"],
                     spec.get("stat", "median"),
                     spec.get("clock", "wall"),
+                    spec.get("device", "cpu"),
                 )
             )
         )
@@ -281,7 +318,9 @@ def main(argv: list[str] | None = None) -> None:
     for faces, frames in tqdm(cases, desc="poisson benchmark", unit="case"):
         rows.append(
             {
-                m: _run_case(m, faces, frames, repeats, args.threads, args.stat, args.clock)
+                m: _run_case(
+                    m, faces, frames, repeats, args.threads, args.stat, args.clock, args.device
+                )
                 for m in ("batched", "reference")
             }
         )
