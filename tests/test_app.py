@@ -212,6 +212,20 @@ def test_requests_are_checked_before_anything_is_queued(tmp_path, monkeypatch):
         queue.close()
 
 
+def test_the_command_refuses_bad_options_in_one_line(tmp_path, capsys):
+    from textmesh4d.cli import main
+
+    runs = str(tmp_path / "runs")
+    assert main(["app", "--runs", runs, "--preset", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown preset 'nope' (known: paper, ") and err.count("\n") == 1
+    assert main(["app", "--runs", runs, "--port", "70000"]) == 2
+    assert "port=70000 is out of range (must be <= 65535)" in capsys.readouterr().err
+    assert main(["app", "--runs", runs, "--set", "dynamic.nope=1"]) == 2
+    assert "dynamic.nope" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_stop_request_keeps_a_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
     # the app's Stop writes RUN/stop; the pipeline stops after that step with a checkpoint
     import torch

@@ -39,13 +39,8 @@ def app_command(
 ) -> None:
     """Serve the local web page: type a prompt, watch the run take shape, play the result."""
     from textmesh4d.app.config import AppConfig
+    from textmesh4d.config import validate
     from textmesh4d.errors import ConfigError
-
-    try:
-        import gradio  # noqa: F401
-    except ImportError:
-        raise ConfigError("the web app needs Gradio: pip install 'textmesh4d[app]'") from None
-    from textmesh4d.app.server import AppServer
 
     config = AppConfig(
         host=host,
@@ -58,6 +53,17 @@ def app_command(
         default_overrides=list(overrides or []),
         viewer_dir=None if viewer_dir is None else str(viewer_dir),
     )
+    validate(config)  # bad options fail before the slow imports
+    if config.default_overrides:
+        from textmesh4d.pipeline import resolve_config
+
+        resolve_config(config.preset, prompt="check", overrides=config.default_overrides)
+    try:
+        import gradio  # noqa: F401
+    except ImportError:
+        raise ConfigError("the web app needs Gradio: pip install 'textmesh4d[app]'") from None
+    from textmesh4d.app.server import AppServer
+
     server = AppServer(config).start()
     typer.echo(f"textmesh4d app at {server.url} (runs in {server.runs}; Ctrl-C to stop)")
     if server.share_url:

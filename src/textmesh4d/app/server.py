@@ -73,8 +73,11 @@ class AppServer:
                 ssr_mode=False,
                 footer_links=[],
             )
-        except OSError as exc:
-            raise ConfigError(f"cannot listen on {c.host}:{port} ({exc})") from None
+        except OSError:  # Gradio's message names its own launch() parameters
+            raise ConfigError(
+                f"cannot listen on {c.host}:{port} (in use, or not this machine's address; "
+                "choose another with --port or --host)"
+            ) from None
         mount_viewer(self.page.app, self.runs, self.viewer_dir)
         self.url, self.share_url = url, share
         return self
