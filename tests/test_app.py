@@ -398,6 +398,14 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
 
             # served: the runs folder and the viewer, nothing else
             assert _get(app.url + f"viewer/{run.name}/files/config.json") == 200
+            # a page that rebinds its DNS name to 127.0.0.1 is refused; a tunnel's other port is not
+            for host, status in (("evil.example", 403), ("localhost:8000", 200)):
+                request = urllib.request.Request(app.url + "config", headers={"Host": host})
+                try:
+                    with urllib.request.urlopen(request, timeout=10) as resp:
+                        assert resp.status == status, host
+                except urllib.error.HTTPError as err:
+                    assert err.code == status, host
             for outside in (
                 f"viewer/{run.name}/files/%2e%2e/app-{app.port}.log",
                 f"viewer/{run.name}/files/../../app-{app.port}.log",

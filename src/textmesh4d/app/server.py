@@ -3,7 +3,8 @@
 Gradio serves files only from the runs folder and the viewer's own folder (its
 ``allowed_paths``); its cache and its uploads go to ``RUNS/.gradio`` (``GRADIO_TEMP_DIR``),
 and uploaded meshes are copied to ``RUNS/uploads/`` under generated names. The server binds
-127.0.0.1 unless ``host`` says otherwise and asks for no share link unless ``share`` is set.
+127.0.0.1 unless ``host`` says otherwise and asks for no share link unless ``share`` is set;
+bound to a loopback address, it answers only requests whose Host is a loopback name.
 """
 
 from __future__ import annotations
@@ -20,6 +21,40 @@ from textmesh4d.errors import ConfigError
 
 GRADIO_DIR = ".gradio"
 """Folder of the runs folder holding Gradio's cache and uploads."""
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+"""Host names a loopback-bound app answers to (any port: an SSH tunnel may change it)."""
+
+
+def host_name(header: str) -> str:
+    """The name part of a Host header: ``localhost:8000`` → ``localhost``, ``[::1]:80`` → ``::1``."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1:].split("]", 1)[0]
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+class LoopbackHostOnly:
+    """ASGI middleware: refuse requests whose Host is not a loopback name (403).
+
+    A page elsewhere that rebinds its own DNS name to 127.0.0.1 reaches the port but sends
+    its own name as Host, so it can neither read the runs nor start jobs.
+    """
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] in ("http", "websocket"):
+            headers = dict(scope.get("headers") or [])
+            name = host_name(headers.get(b"host", b"").decode("latin-1"))
+            if name not in LOOPBACK_NAMES:
+                if scope["type"] == "websocket":
+                    await send({"type": "websocket.close", "code": 1008})
+                    return
+                await send({"type": "http.response.start", "status": 403, "headers": []})
+                await send({"type": "http.response.body", "body": b"forbidden host"})
+                return
+        await self.app(scope, receive, send)
 
 
 def free_port(host: str) -> int:
@@ -53,11 +88,15 @@ class AppServer:
         self.share_url: str | None = None
 
     def start(self) -> AppServer:
+        from starlette.middleware import Middleware
+
         from textmesh4d.app.page import CSS
         from textmesh4d.app.viewer import mount_viewer
 
         c = self.config
         port = c.port or free_port(c.host)
+        loopback = host_name(c.host) in LOOPBACK_NAMES and not c.share
+        middleware = [Middleware(LoopbackHostOnly)] if loopback else []
         try:
             _, url, share = self.page.launch(
                 server_name=c.host,
@@ -72,6 +111,7 @@ class AppServer:
                 css=CSS,
                 ssr_mode=False,
                 footer_links=[],
+                app_kwargs={"middleware": middleware},
             )
         except OSError:  # Gradio's message names its own launch() parameters
             raise ConfigError(
