@@ -8,6 +8,7 @@ worker (``xdist_group``; ``make test`` passes ``--dist loadgroup``).
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import os
@@ -390,15 +391,13 @@ def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys):
 
 
 @ON_RAY
-def test_report_shows_one_entry_per_job_and_sorts_the_table(whole, tmp_path, capsys):
+def test_report_writes_one_entry_per_job_and_the_csv_of_the_manifests_numbers(whole, capsys):
     out, _ = whole
     assert main(["report", str(out)]) == 0
     assert "report.html" in capsys.readouterr().out
     entries = read_manifest(out)
     lines = (out / "report.csv").read_text().splitlines()
     assert lines[0].split(",") == list(CSV_COLUMNS)
-    import csv
-
     rows = list(csv.DictReader(lines))
     assert [r["job"] for r in rows] == [e.job for e in entries]
     for row, e in zip(rows, entries):
@@ -411,10 +410,20 @@ def test_report_shows_one_entry_per_job_and_sorts_the_table(whole, tmp_path, cap
     # one run directory makes a report of one entry, written inside it
     single, _ = write_report(out / entries[0].run_dir)
     assert single.read_text().count('<section class="entry"') == 1
-    if not CHROMIUM.exists():
-        pytest.skip("needs headless Chromium at /usr/bin/chromium (make browser)")
+
+
+@ON_RAY
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_report_page_in_headless_chromium_shows_every_job_and_sorts(whole):
     from playwright.sync_api import sync_playwright
 
+    out, _ = whole
+    if not (out / "report.html").is_file():
+        write_report(out)
+    entries = read_manifest(out)
     problems: list[str] = []
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)

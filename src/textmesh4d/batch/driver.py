@@ -162,7 +162,10 @@ def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEn
                 entry.node, entry.attempt_seconds = previous.node, previous.attempt_seconds
             entry = summarize_run(dataclasses.replace(entry, status="done"), out)
         elif state == "started":
-            saved = json.loads((run / "config.json").read_text(encoding="utf-8"))
+            try:
+                saved = json.loads((run / "config.json").read_text(encoding="utf-8"))
+            except (OSError, json.JSONDecodeError):
+                saved = {}  # not a config this project wrote
             if (saved.get("prompt"), saved.get("seed")) != (cfg["prompt"], cfg["seed"]):
                 entry.status = "failed"
                 entry.error = (
