@@ -73,7 +73,12 @@ class AppServer:
         validate(config)
         self.config = config
         self.runs = Path(config.runs).resolve()
-        self.runs.mkdir(parents=True, exist_ok=True)
+        try:
+            self.runs.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(
+                f"--runs {config.runs}: cannot use it as a folder ({exc.strerror})"
+            ) from None
         self.viewer_dir = find_viewer_dir(config.viewer_dir).resolve()
         # Gradio reads its cache folder when imported: set it first (uploads land there too)
         os.environ["GRADIO_TEMP_DIR"] = str(self.runs / GRADIO_DIR)
