@@ -423,6 +423,7 @@ def test_one_pass_render_with_more_silhouette_pairs_than_its_first_room_equals_t
     first (2·(H + W) per view, and 1024), so the pair arrays grow while views are rendered:
     images and gradients against the PyTorch path, with several threads too."""
     from textmesh4d.render import cpu_kernels
+    from textmesh4d.render.cpu import functions as cpu_functions
 
     n, res = 24, (64, 64)
     g = torch.Generator().manual_seed(21)
@@ -446,7 +447,8 @@ def test_one_pass_render_with_more_silhouette_pairs_than_its_first_room_equals_t
         found.append((args[-1] - args[-2], out[2]))  # views of the range, pairs found
         return out
 
-    monkeypatch.setattr(cpu_kernels, "_render_forward", counting)
+    # RenderPass (render/cpu/functions.py) looks the kernel up in its own module
+    monkeypatch.setattr(cpu_functions, "_render_forward", counting)
 
     def make_inputs():
         return {

@@ -2,7 +2,7 @@
 
 On float32/float64 CPU tensors the hot steps (visibility, barycentrics, interpolation, the
 silhouette search and blend of antialiasing, edge topology) run as compiled kernels from
-:mod:`.cpu_kernels` when numba imports (``backend="auto"``/``"numba"``); the PyTorch code
+:mod:`.cpu` when numba imports (``backend="auto"``/``"numba"``); the PyTorch code
 here is the reference they match and the path for every other device (``"torch"``).
 
 Four pure functions, batched over B views:
@@ -372,7 +372,7 @@ def check_face_indices(faces: Tensor, n_verts: int) -> None:
 
 
 def cpu_kernels_for(x: Tensor, backend: Backend) -> ModuleType | None:
-    """The compiled CPU kernels (:mod:`.cpu_kernels`) when ``backend`` asks for them or
+    """The compiled CPU kernels (:mod:`.cpu`) when ``backend`` asks for them or
     ``"auto"`` allows them for tensor x (float32/float64 on CPU, numba importable), else None."""
     if backend not in BACKENDS:
         raise RenderError(f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})")
@@ -385,7 +385,7 @@ def cpu_kernels_for(x: Tensor, backend: Backend) -> ModuleType | None:
             )
         return None
     try:
-        return importlib.import_module("textmesh4d.render.cpu_kernels")
+        return importlib.import_module("textmesh4d.render.cpu")
     except ImportError:
         if backend == "numba":
             raise RenderError(
@@ -422,7 +422,7 @@ def rasterize(
     work arrays; they change speed and memory, never the result.
 
     ``backend`` picks the visibility pass: ``"numba"`` the compiled CPU kernel
-    (:func:`.cpu_kernels.zbuffer`, CPU tensors only), ``"torch"`` batched PyTorch (any
+    (:func:`.cpu.zbuffer`, CPU tensors only), ``"torch"`` batched PyTorch (any
     device), ``"auto"`` numba for float32/float64 CPU tensors when it imports, else torch.
     Both give the same face ids bit for bit.
     """
@@ -714,7 +714,7 @@ def antialias(
     is differentiable w.r.t. pos (B,V,4) (clip space) as well as color.
     ``topology`` (F,3) from :func:`edge_topology` may be passed to reuse it across calls.
     ``backend`` as in :func:`rasterize`: the compiled kernels
-    (:func:`.cpu_kernels.silhouette_pairs`, :class:`.cpu_kernels.Antialias`) follow the same
+    (:func:`.cpu.silhouette_pairs`, :class:`.cpu.Antialias`) follow the same
     rules pair by pair.
     """
     b, h, w, c = color.shape

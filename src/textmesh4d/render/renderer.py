@@ -2,7 +2,7 @@
 
 Batched over B views; one mesh for all of them, or one per view (the frames of a 4D
 mesh, ``vertices`` (B,V,3)). The rasterizer (:mod:`.rasterizer`) runs on any device in
-PyTorch, and on CPU tensors through compiled kernels (:mod:`.cpu_kernels`) when numba
+PyTorch, and on CPU tensors through compiled kernels (:mod:`.cpu`) when numba
 imports; on CUDA tensors the nvdiffrast backend is used when ``nvdiffrast.torch`` imports.
 Differentiable w.r.t. vertices (interior pixels through the barycentrics, silhouettes
 through :func:`~.rasterizer.antialias`), vertex colors and texture.
@@ -243,7 +243,7 @@ def _render_compiled(
     threads,
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:
     """rgb, alpha and the lazy geometry images from the one-pass compiled CPU render
-    (:class:`.cpu_kernels.RenderPass`): no fragment arrays, no intermediate images."""
+    (:class:`.cpu.RenderPass`): no fragment arrays, no intermediate images."""
     batch, (h, w) = len(cams), cams.resolution
     n_verts = verts.shape[1]
     # straight from the vertices (no clip-space (B,V,4) in between), autograd on
@@ -302,7 +302,7 @@ def _render_fragments(
 ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor, Tensor]]]:  # fmt: skip
     """rgb, alpha and the geometry images through :class:`~.rasterizer.Fragments`: the
     PyTorch path on any device, nvdiffrast on CUDA, and textured meshes on CPU (per-fragment
-    kernels of :mod:`.cpu_kernels`)."""
+    kernels of :mod:`.cpu`)."""
     batch, (h, w) = len(cams), cams.resolution
     if use_nvdiffrast:
         frags = nvdiffrast_backend.rasterize(pos, faces, (h, w))
