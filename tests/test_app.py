@@ -301,7 +301,7 @@ class App:
             _wait(
                 lambda: self.proc.poll() is not None or _get(self.url + "config") == 200, 90, 0.25
             )
-        except AssertionError:
+        except BaseException:  # never leave the server running
             self.close()
             raise
         assert self.proc.poll() is None, self.log.read_text()[-3000:]
