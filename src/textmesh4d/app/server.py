@@ -112,7 +112,7 @@ class AppServer:
                 quiet=True,
                 show_error=True,
                 allowed_paths=[str(self.runs), str(self.viewer_dir)],
-                max_file_size=f"{c.max_upload_mb:g}mb",
+                max_file_size=int(c.max_upload_mb * 1e6),  # bytes, as Submitter counts them
                 css=CSS,
                 ssr_mode=False,
                 footer_links=[],
