@@ -140,15 +140,35 @@ def test_the_papers_user_study_prompts_ship_as_a_prompt_set():
 
 
 def test_missing_weights_stop_the_batch_before_any_job(tmp_path, monkeypatch, capsys):
+    # the paper's 48 prompts × 2 seeds resolve; the paper's models are not in this cache
     monkeypatch.setenv("HF_HOME", str(tmp_path / "empty-cache"))
-    prompts = tmp_path / "p.txt"
-    prompts.write_text("a cat\na dog\n")
     out = tmp_path / "batch"
-    assert main(["batch", str(prompts), "--out", str(out), "--quiet"]) == 2
+    args = ["batch", "--prompt-set", "paper-user-study", "--seeds", "0,1", "--out", str(out)]
+    assert main(args) == 2
     assert "textmesh4d models download" in capsys.readouterr().err
     assert not out.exists()
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
     with pytest.raises(ConfigError, match="unknown config key"):
         make_jobs(read_prompts(prompts), overrides=("static.stepz=1",))[0].config()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "give a prompt file or --prompt-set NAME"),
+        (["--prompt-set", "paper-user-study"], "give the batch directory: --out DIR"),
+        (["--prompt-set", "paper-user-study", "--out", "x", "--seeds", "0,a"], "--seeds '0,a'"),
+        (["--prompt-set", "nope", "--out", "x"], "unknown prompt set 'nope'"),
+        (["--status", "."], "is not a batch directory (no manifest.jsonl)"),
+    ],
+)
+def test_bad_batch_commands_are_one_line_errors(args, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["batch", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
 
 
 def test_a_folder_that_is_not_a_batch_needs_force(tmp_path, capsys):
@@ -362,7 +382,7 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_the_batch(
 
 
 @ON_RAY
-def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys):
+def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys, monkeypatch):
     (tmp_path / "bad.obj").write_text("garbage\nnot a mesh\n")
     prompts = tmp_path / "meshes.jsonl"
     prompts.write_text(
@@ -372,7 +392,13 @@ def test_a_job_with_a_bad_mesh_fails_alone(cluster, tmp_path, capsys):
         + "\n"
     )
     out = tmp_path / "batch"
+    import textmesh4d.pipeline as pipeline
+
+    checks = []
+    check_priors = pipeline.check_priors
+    monkeypatch.setattr(pipeline, "check_priors", lambda c: checks.append(c) or check_priors(c))
     assert main(batch_args(prompts, out, cluster)) == 1
+    assert len(checks) == 1  # the driver checks the models once for both jobs
     printed = capsys.readouterr().out
     good, bad = read_manifest(out)
     assert (good.status, good.kind, good.error) == ("done", "animate", None)
