@@ -269,6 +269,17 @@ def test_usd_as_usd_core_reads_it(tmp_path):
     assert texture.GetIdAttr().Get() == "UsdUVTexture"
     assert Path(texture.GetInput("file").Get().resolvedPath) == texture_path(path).resolve()
     assert texture_path(path).is_file()
+    # usd-core's shading and geometry validators find nothing (varname is a string input)
+    from pxr import UsdValidation
+
+    registry = UsdValidation.ValidationRegistry()
+    checks = [
+        registry.GetOrLoadValidatorByName(m.name)
+        for m in registry.GetAllValidatorMetadata()
+        if m.name.startswith(("usdShadeValidators:", "usdGeomValidators:"))
+    ]
+    assert len(checks) >= 2
+    assert [e.GetMessage() for e in UsdValidation.ValidationContext(checks).Validate(stage)] == []
 
 
 def test_read_glb_without_our_index_or_animation(tmp_path):

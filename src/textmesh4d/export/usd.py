@@ -146,7 +146,7 @@ def _define_stage(stage, sequence: MeshSequence, png: Path | None):
     if png is not None and mesh.has_uvs:
         reader = UsdShade.Shader.Define(stage, "/Root/Looks/Material/StReader")
         reader.CreateIdAttr("UsdPrimvarReader_float2")
-        reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
         texture = UsdShade.Shader.Define(stage, "/Root/Looks/Material/Texture")
         texture.CreateIdAttr("UsdUVTexture")
         texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(f"./{png.name}"))
@@ -159,7 +159,7 @@ def _define_stage(stage, sequence: MeshSequence, png: Path | None):
     elif mesh.vertex_colors is not None:
         reader = UsdShade.Shader.Define(stage, "/Root/Looks/Material/ColorReader")
         reader.CreateIdAttr("UsdPrimvarReader_float3")
-        reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("displayColor")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
         diffuse.ConnectToSource(reader.CreateOutput("result", Sdf.ValueTypeNames.Float3))
     else:
         diffuse.Set(Gf.Vec3f(0.8, 0.8, 0.8))
