@@ -33,7 +33,7 @@ from textmesh4d.batch.jobs import (
     run_state,
     slug,
 )
-from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table
+from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table, summarize_run
 from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
 from textmesh4d.cli import main
 from textmesh4d.errors import ConfigError
@@ -193,6 +193,47 @@ def test_curve_svg_puts_the_values_on_the_plot():
     long = curve_svg("x", [float(i) for i in range(1000)], 108, 56, 10)
     points = long.split('points="')[1].split('"')[0].split()
     assert len(points) == 11 and points[0] == "4.0,52.0" and points[-1] == "104.0,16.0"
+
+
+def test_summarize_run_reads_the_runs_metrics(tmp_path):
+    run = tmp_path / "job-s0-1"
+    run.mkdir()
+    metrics = {
+        "stage": "done",
+        "finished": True,
+        "wall_time_seconds": {"setup": 1.5, "static": 2.0, "dynamic": 0.25},
+        "peak_memory": {
+            "cpu_max_rss_bytes": 3 * 2**30,
+            "cuda_max_allocated_bytes": 2**30,  # the last phase's: the pipeline resets it per phase
+            "phases": {
+                "static": {"peak_rss_mib": 3072.0, "cuda_peak_allocated_mib": 5120.0},
+                "dynamic": {"peak_rss_mib": 2048.0, "cuda_peak_allocated_mib": 1024.0},
+            },
+        },
+        "exports": {"glb": "animation.glb"},
+        "clip": {"clip_score": None, "reason": "not cached"},
+        "geometry": {"jitter_mean": 0.5, "flipped_fraction_mean": 0.0, "volume_ratio_mean": None},
+    }
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    entry = ManifestEntry(job=run.name, prompt="p", seed=0, run_dir=run.name)
+    entry.peak_memory = {"cpu_max_rss_bytes": 1}  # the task's measurement: the run's wins
+    out = summarize_run(entry, tmp_path)
+    assert out.stage == "done" and out.wall_time_seconds == 3.75
+    assert out.peak_memory == {
+        "cpu_max_rss_bytes": 3 * 2**30,
+        "cuda_max_allocated_bytes": 5 * 2**30,
+    }
+    assert out.exports == {"glb": f"{run.name}/animation.glb"}
+    assert (out.clip_score, out.clip_reason) == (None, "not cached")
+    assert out.geometry == {
+        "flipped_fraction": 0.0,
+        "edge_distortion": None,
+        "jitter": 0.5,
+        "volume_ratio": None,
+    }
+    assert run_state(run) == "done"
+    missing = ManifestEntry(job="x", prompt="p", seed=0, run_dir="x", peak_memory={"a_bytes": 2})
+    assert summarize_run(missing, tmp_path) == missing  # no metrics: the entry as it was
 
 
 def test_status_table_lists_every_job_and_counts_them():

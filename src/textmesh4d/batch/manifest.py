@@ -125,12 +125,7 @@ def summarize_run(entry: ManifestEntry, batch_dir: str | Path) -> ManifestEntry:
     out.wall_time_seconds = float(sum(wall.values())) if wall else None
     peak = metrics.get("peak_memory")
     if isinstance(peak, dict):  # the run's own peaks, when it recorded them
-        numbers = {
-            k: int(v)
-            for k, v in peak.items()
-            if k.endswith("_bytes") and isinstance(v, int | float)
-        }
-        out.peak_memory = numbers or out.peak_memory
+        out.peak_memory = _run_peaks(peak) or out.peak_memory
     exports = metrics.get("exports") or {}
     out.exports = {k: str(Path(entry.run_dir) / v) for k, v in exports.items()}
     clip = metrics.get("clip")
@@ -141,6 +136,26 @@ def summarize_run(entry: ManifestEntry, batch_dir: str | Path) -> ManifestEntry:
     if isinstance(geometry, dict):
         out.geometry = {k: geometry.get(f"{k}_mean") for k in GEOMETRY_KEYS}
     return out
+
+
+def _run_peaks(peak: dict[str, Any]) -> dict[str, int]:
+    """The byte counts of metrics.json's peak_memory; the CUDA peak is the largest of its
+    phases' (the pipeline resets CUDA's peak at every phase, so the top-level number is the
+    last phase's)."""
+    numbers = {
+        k: int(v) for k, v in peak.items() if k.endswith("_bytes") and isinstance(v, int | float)
+    }
+    phases = peak.get("phases")
+    cuda = [
+        int(r["cuda_peak_allocated_mib"] * 2**20)
+        for r in (phases.values() if isinstance(phases, dict) else ())
+        if isinstance(r, dict) and isinstance(r.get("cuda_peak_allocated_mib"), int | float)
+    ]
+    if cuda:
+        numbers["cuda_max_allocated_bytes"] = max(
+            [numbers.get("cuda_max_allocated_bytes", 0), *cuda]
+        )
+    return numbers
 
 
 def _number(value: float | None, spec: str) -> str:
