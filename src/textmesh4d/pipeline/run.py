@@ -1,28 +1,10 @@
-"""The whole text-to-4D pipeline in one run directory, with checkpoints and resume.
+"""One run of the pipeline in its run directory: the stages in order, previews, exports, metrics.
 
-``generate``: static stage (text → canonical textured mesh) → dynamic stage (video score
-distillation → L frames) → exports, metrics. ``animate`` (``from_mesh``): a user's mesh
-goes straight to the dynamic stage — its texture if it has one, else its vertex colors,
-else the renderer's neutral gray.
-
-Run directory::
-
-    RUN/
-      config.json            the resolved PipelineConfig (what --resume reads back)
-      run.log                the log
-      metrics.json           loss curves, geometry metrics, CLIP score, wall time, peak memory
-      checkpoints/latest.pt  the last checkpoint (atomic; torch.save, read with weights_only)
-      previews/*.png         renders while running
-      canonical.glb          the static stage's textured mesh (generate only)
-      result.safetensors     canonical vertices, faces, frames, UVs, texture (exact floats)
-      animation.glb/.usd/_obj/.mp4/.gif/_sheet.png   the exports
-
-A checkpoint is written every ``checkpoints.every`` steps of every optimization loop and at
-every phase change; it holds the stage's parameters, optimizer states, every random
-generator (the stages', the guidances', torch's, numpy's, Python's), the step and the
-curves so far. :func:`resume` continues from it exactly: on the CPU with a fixed seed the
-resumed run's results are bit-identical to an uninterrupted run's, and a killed run loses
-at most ``every`` steps.
+:func:`generate` starts a new run directory, :func:`resume` continues one from its last
+checkpoint; both execute a :class:`_Run`, which builds the priors (the static ones first,
+released before the video prior is built), runs the static stage (or loads the user's mesh
+for ``animate``), the dynamic stage and the exports, writing checkpoints, previews,
+progress.json and metrics.json on the way.
 """
 
 from __future__ import annotations
@@ -30,11 +12,9 @@ from __future__ import annotations
 import gc
 import logging
 import random
-import re
 import resource
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,210 +22,34 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from textmesh4d.config import apply_overrides, load_config, param, to_dict, validate
-from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
+from textmesh4d.config import load_config, to_dict, validate
+from textmesh4d.dynamic.stage import DynamicStage
 from textmesh4d.errors import ConfigError, TextMesh4DError
-from textmesh4d.export.convert import FORMATS, KNOWN_FORMATS
-from textmesh4d.export.preview import PreviewConfig
-from textmesh4d.export.rig import RigConfig
 from textmesh4d.fileio import write_with
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
-from textmesh4d.guidance.clip_score import CLIPScoreConfig
-from textmesh4d.guidance.presets import PriorsPreset, get_preset
 from textmesh4d.memory import PhaseMemory
+from textmesh4d.pipeline.config import PipelineConfig
+from textmesh4d.pipeline.state import (
+    CHECKPOINT_NAME,
+    STAGES,
+    guidance_state,
+    load_guidance_state,
+    read_checkpoint,
+    rng_state,
+    set_rng_state,
+)
 from textmesh4d.progress import RunProgress
 from textmesh4d.render.camera import Cameras
 from textmesh4d.rundir import RunDirectory
-from textmesh4d.static.stage import StaticStage, StaticStageConfig
+from textmesh4d.static.stage import StaticStage
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("textmesh4d.pipeline")
 
-CHECKPOINT_NAME = "checkpoints/latest.pt"
-"""Path of the checkpoint inside a run directory."""
 RESULT_NAME = "result.safetensors"
 """Path of the exact result tensors inside a run directory."""
-STAGES = ("static", "dynamic", "export", "done")
-"""The pipeline's stages in order (a checkpoint records the one it was taken in)."""
 
 
-# --------------------------------------------------------------------------- config
-@dataclass
-class ExportConfig:
-    """What the run writes at the end."""
-
-    formats: tuple[str, ...] = FORMATS
-    """Export formats (glb, usd, obj, mp4, gif, png; the rigs glb-skinned and usd-skel only
-    when listed)."""
-    fps: float = param(24.0, gt=0)
-    """Playback rate of the animation."""
-    preview: PreviewConfig = field(default_factory=PreviewConfig)
-    """Rendering of the video and contact-sheet exports."""
-    rig: RigConfig = field(default_factory=RigConfig)
-    """Skinning decomposition of the glb-skinned and usd-skel exports."""
-
-    def check(self) -> None:
-        unknown = [f for f in self.formats if f not in KNOWN_FORMATS]
-        if unknown:
-            raise ConfigError(
-                f"export.formats: unknown format {unknown[0]!r} "
-                f"(known: {', '.join(KNOWN_FORMATS)})"
-            )
-
-
-@dataclass
-class CheckpointConfig:
-    """Checkpoints and previews while running."""
-
-    every: int = param(50, ge=1)
-    """Steps between checkpoints (a killed run loses at most this many)."""
-    preview_every: int = param(200, ge=0)
-    """Steps between preview images (0: none while running)."""
-    preview_resolution: int = param(128, ge=16, le=2048)
-    """Side of each preview view in pixels."""
-
-
-@dataclass
-class EvaluationConfig:
-    """Measurements written to metrics.json."""
-
-    clip_score: bool = True
-    """Score renders against the prompt with CLIP when its weights are available."""
-    clip: CLIPScoreConfig = field(default_factory=CLIPScoreConfig)
-    """The CLIP model."""
-    views: int = param(4, ge=1)
-    """Views (evenly spaced in azimuth) rendered for the CLIP score."""
-    resolution: int = param(224, ge=16, le=1024)
-    """Side of those renders in pixels."""
-
-
-@dataclass
-class PipelineConfig:
-    """A whole run: priors, both stages, exports, checkpoints, evaluation."""
-
-    prompt: str = ""
-    """The text prompt."""
-    seed: int = 0
-    """Seed of every random draw of the run (stages and priors)."""
-    preset: str = "paper"
-    """Name of the preset the run started from (paper, paper-rehearsal, paper-lowvram, cpu-tiny)."""
-    device: str = "auto"
-    """Torch device: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda``, ``cuda:1``..."""
-    from_mesh: str | None = None
-    """Start at the dynamic stage with this mesh file instead of the static stage."""
-    priors: PriorsPreset = field(default_factory=PriorsPreset)
-    """The priors: multi-view and 2-D terms of the static stage, video term of the dynamic stage."""
-    static: StaticStageConfig = field(default_factory=StaticStageConfig)
-    """The static stage."""
-    dynamic: DynamicStageConfig = field(default_factory=DynamicStageConfig)
-    """The dynamic stage."""
-    export: ExportConfig = field(default_factory=ExportConfig)
-    """Exports."""
-    checkpoints: CheckpointConfig = field(default_factory=CheckpointConfig)
-    """Checkpoints and previews."""
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-    """Metrics."""
-
-    threads: int = param(0, ge=0)
-    """CPU threads of torch for the run, which the compiled CPU renderer also takes for its
-    views (0: torch's default, read at the start); a fixed count is what makes CPU runs repeat
-    bit for bit."""
-
-    def check(self) -> None:
-        if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
-            raise ConfigError(f"device={self.device!r} is not auto, cpu, cuda, cuda:N or mps")
-
-
-def paper_config() -> PipelineConfig:
-    """The method's settings (GPU, published weights)."""
-    return PipelineConfig(preset="paper", priors=get_preset("paper"))
-
-
-def cpu_tiny_config() -> PipelineConfig:
-    """Tiny random priors and tiny stages: the whole plumbing on a CPU in well under a minute."""
-    cfg = PipelineConfig(preset="cpu-tiny", priors=get_preset("cpu-tiny"), device="cpu")
-    s = cfg.static
-    s.neus.encoding.kind = "hashgrid"
-    h = s.neus.encoding.hashgrid
-    h.levels, h.log2_hashmap_size, h.base_resolution, h.per_level_scale = 4, 10, 8, 1.5
-    s.neus.sdf.hidden, s.neus.color.hidden = 16, 16
-    (
-        s.neus.render.num_samples,
-        s.neus.render.occupancy_resolution,
-        s.neus.render.cos_anneal_end_steps,
-    ) = 16, 16, 8
-    s.optim.steps = 8
-    s.views.resolution = 32
-    s.marching_cubes.resolution, s.marching_cubes.target_faces = 32, 600
-    s.refine.steps, s.refine.dof_samples = 4, 256
-    s.texture.resolution, s.texture.padding = 64, 2
-    d = cfg.dynamic
-    d.num_frames, d.resolution, d.steps, d.views_per_step, d.dof_samples = 4, 32, 6, 1, 256
-    cfg.export.preview = PreviewConfig(resolution=64, sheet_frames=2, sheet_views=2, batch=8)
-    cfg.checkpoints.every, cfg.checkpoints.preview_every, cfg.checkpoints.preview_resolution = (
-        2,
-        4,
-        32,
-    )
-    cfg.evaluation.resolution = 64
-    return cfg
-
-
-def paper_rehearsal_config() -> PipelineConfig:
-    """``paper`` exactly with full-size random weights (nothing to download; outputs meaningless)."""
-    return PipelineConfig(preset="paper-rehearsal", priors=get_preset("paper-rehearsal"))
-
-
-def paper_lowvram_config() -> PipelineConfig:
-    """``paper`` with the priors' memory levers on (guidance/presets.py: paper-lowvram)."""
-    return PipelineConfig(preset="paper-lowvram", priors=get_preset("paper-lowvram"))
-
-
-PIPELINE_PRESETS: dict[str, Callable[[], PipelineConfig]] = {
-    "paper": paper_config,
-    "paper-rehearsal": paper_rehearsal_config,
-    "paper-lowvram": paper_lowvram_config,
-    "cpu-tiny": cpu_tiny_config,
-}
-"""Preset name → full pipeline config."""
-
-
-def resolve_config(
-    preset: str = "paper",
-    *,
-    prompt: str | None = None,
-    seed: int | None = None,
-    frames: int | None = None,
-    from_mesh: str | Path | None = None,
-    overrides: list[str] | tuple[str, ...] = (),
-) -> PipelineConfig:
-    """The config of a new run: ``preset``, then seed/frames/mesh options, then ``key.sub=value`` overrides.
-
-    The seed is copied into every prior and the dynamic stage, so one number fixes the
-    run. Unknown keys and out-of-range values raise ConfigError here, before any work.
-    """
-    if preset not in PIPELINE_PRESETS:
-        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PIPELINE_PRESETS)})")
-    cfg = PIPELINE_PRESETS[preset]()
-    if prompt is not None:
-        cfg.prompt = prompt
-    if seed is not None:
-        cfg.seed = seed
-    for prior in (cfg.priors.mvdream, cfg.priors.sds, cfg.priors.vsd, cfg.priors.video):
-        prior.seed = cfg.seed
-    cfg.dynamic.seed = cfg.seed
-    if frames is not None:
-        cfg.dynamic.num_frames = frames
-    if from_mesh is not None:
-        cfg.from_mesh = str(from_mesh)
-    cfg = apply_overrides(cfg, list(overrides))
-    if not cfg.prompt.strip():
-        raise ConfigError("the prompt is empty")
-    validate(cfg)
-    return cfg
-
-
-# --------------------------------------------------------------------------- results
 @dataclass
 class RunResult:
     """What a finished run produced."""
@@ -260,56 +64,6 @@ class RunResult:
     """Format → written path."""
     metrics: dict[str, Any]
     """What metrics.json holds."""
-
-
-# --------------------------------------------------------------------------- state helpers
-def _guidance_state(guidance: Guidance | None) -> dict:
-    """A guidance's own state: its random generator and trainable parameters (e.g. VSD's LoRA)."""
-    if guidance is None:
-        return {}
-    gen = getattr(guidance, "generator", None)
-    return {
-        "generator": gen.get_state() if isinstance(gen, torch.Generator) else None,
-        "params": [p.detach().clone() for p in guidance.parameters()],
-    }
-
-
-def _load_guidance_state(guidance: Guidance | None, state: dict) -> None:
-    if guidance is None or not state:
-        return
-    gen = getattr(guidance, "generator", None)
-    if isinstance(gen, torch.Generator) and state["generator"] is not None:
-        gen.set_state(state["generator"])
-    with torch.no_grad():
-        for p, saved in zip(guidance.parameters(), state["params"]):
-            p.copy_(saved)
-
-
-def _rng_state() -> dict:
-    # libraries may draw from numpy's legacy global generator: it is part of the state
-    np_state = np.random.get_state()  # noqa: NPY002
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
-        "python": random.getstate(),
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    name, keys, *rest = state["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))  # noqa: NPY002
-    random.setstate(_tuples(state["python"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _tuples(x):
-    """Lists back to tuples (random.setstate needs the exact nesting)."""
-    return tuple(_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
 def _peak_memory(device: torch.device) -> dict[str, int]:
@@ -340,7 +94,6 @@ def _turntable(views: int, resolution: int, device: torch.device, distance: floa
     return Cameras.orbit(15.0, azimuth, distance, 40.0, (resolution, resolution)).to(device)
 
 
-# --------------------------------------------------------------------------- the run
 class _Run:
     """One execution of a run directory's config, fresh or from its checkpoint."""
 
@@ -426,7 +179,7 @@ class _Run:
         self.release_static_priors()
         cfg = self.config
         self.guidance_video = build_guidance(cfg.priors.video, cfg.prompt, device=self.device)
-        _load_guidance_state(self.guidance_video, self.saved_video_state)
+        load_guidance_state(self.guidance_video, self.saved_video_state)
         self.saved_video_state = {}
 
     def start_threads(self) -> None:
@@ -449,8 +202,8 @@ class _Run:
             "version": 1,
             "stage": self.stage_name,
             "timings": dict(self.timings),
-            "rng": _rng_state(),
-            "guidances": {k: _guidance_state(g) for k, g in self.guidances().items()},
+            "rng": rng_state(),
+            "guidances": {k: guidance_state(g) for k, g in self.guidances().items()},
         }
         if self.static is not None:
             state["static"] = self.static.state_dict()
@@ -471,7 +224,7 @@ class _Run:
         self.timings = {k: float(v) for k, v in state["timings"].items()}
         self.saved_rng = state["rng"]
         for key, guidance in self.guidances().items():
-            _load_guidance_state(guidance, state["guidances"].get(key, {}))
+            load_guidance_state(guidance, state["guidances"].get(key, {}))
         self.saved_video_state = state["guidances"].get("video", {})
         if self.static is not None and "static" in state:
             self.static.load_state_dict(state["static"])
@@ -482,7 +235,7 @@ class _Run:
     def _resume_rng(self) -> None:
         # set once, right where the interrupted loop stood, after everything is rebuilt
         if self.saved_rng is not None:
-            _set_rng_state(self.saved_rng)
+            set_rng_state(self.saved_rng)
             self.saved_rng = None
 
     def _dynamic_state(self) -> dict:
@@ -839,10 +592,5 @@ def resume(run_dir: str | Path, *, progress: bool = True) -> RunResult:
     config = load_config(PipelineConfig, config_path)
     run = RunDirectory(run_dir, force=True)
     ckpt_path = run.path / CHECKPOINT_NAME
-    checkpoint = None
-    if ckpt_path.is_file():
-        try:
-            checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # a torn or foreign file: say which, do not guess
-            raise TextMesh4DError(f"cannot read checkpoint {ckpt_path}: {exc}") from None
+    checkpoint = read_checkpoint(ckpt_path) if ckpt_path.is_file() else None
     return _Run(config, run, progress=progress).execute(checkpoint)
