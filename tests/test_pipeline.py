@@ -74,7 +74,11 @@ def test_generate_cpu_tiny_writes_every_export_and_the_metrics(finished):
     assert len(metrics["loss_curves"]["static/neus/loss"]) == 8
     assert len(metrics["loss_curves"]["static/refine/dof"]) == 4
     assert len(metrics["loss_curves"]["dynamic/total"]) == 10
-    assert set(metrics["wall_time_seconds"]) >= {"setup", "static", "dynamic", "export"}
+    wall = metrics["wall_time_seconds"]
+    assert set(wall) >= {"setup", "static", "dynamic", "export"}
+    # each stage's time is booked to it: the exports (video, GIF, sheet) are not under "done"
+    assert wall.get("done", 0.0) < 0.1 * wall["export"]
+    assert sum(wall.values()) <= seconds
     assert metrics["peak_memory"]["cpu_max_rss_bytes"] > 0
     assert metrics["geometry"]["num_frames"] == 4
     assert metrics["clip"]["clip_score"] is None and "models download" in metrics["clip"]["reason"]

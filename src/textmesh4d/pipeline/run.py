@@ -196,6 +196,11 @@ class _Run:
         self.timings[name] = self.timings.get(name, 0.0) + now - self._mark
         self._mark = now
 
+    def enter(self, stage: str) -> None:
+        """Book the time so far to the stage that ends, then move on to ``stage``."""
+        self._tick()
+        self.stage_name = stage
+
     def checkpoint(self) -> None:
         self._tick()
         state: dict[str, Any] = {
@@ -304,7 +309,7 @@ class _Run:
         self._resume_rng()
         self.memory.start(f"static/{self.static.phase}")
         self.static.run(self.static_hook)
-        self.stage_name = "dynamic"
+        self.enter("dynamic")
         self.checkpoint()
 
     def dynamic_inputs(self) -> tuple[Mesh, torch.Tensor | None, Mesh]:
@@ -357,7 +362,7 @@ class _Run:
                 self.report("dynamic", self.dynamic_step, steps, record)
         with torch.no_grad():
             self.frames = self.dynamic.frames().detach().float()
-        self.stage_name = "export"
+        self.enter("export")
         self.checkpoint()
 
     @torch.no_grad()
@@ -520,7 +525,7 @@ class _Run:
                 self.report("export", 0, 0, {})
                 self.memory.start("export")
                 exports = self.run_export()
-                self.stage_name = "done"
+                self.enter("done")
                 self.checkpoint()  # a resume of a finished run only writes the exports again
                 metrics = self.write_metrics(final=True)
                 elapsed = sum(self.timings.values())
