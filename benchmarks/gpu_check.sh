@@ -6,7 +6,7 @@
 #   benchmarks/gpu_check.sh OUTDIR                 # on the GPU machine, from the repository root
 #   benchmarks/gpu_check.sh --dry-run OUTDIR       # print the steps and their time boxes only
 #   DEVICE=cpu benchmarks/gpu_check.sh OUTDIR      # the same steps on the CPU at tiny sizes
-#   benchmarks/gpu_check.sh --download-wheels DIR  # where a registry is reachable: the wheels
+#   benchmarks/gpu_check.sh --download-wheels DIR  # where a registry is reachable: the wheels (about 26 MB)
 #                                                  # (CPython 3.12, x86-64) a CUDA image lacks
 #
 # Python: $PYTHON if set; else the first of python3 / python whose torch sees CUDA (the
@@ -25,7 +25,7 @@ usage() { sed -n '2,10p' "$0" >&2; exit 2; }
 DRY=0
 WHEEL_PACKAGES=(
   "cholespy==2.2.0" "diffusers==0.43.0" "PyMCubes==0.1.6" "fast_simplification==0.2.0"
-  "trimesh==5.2.5" "xatlas==0.0.11" "deodr==0.2.3"
+  "trimesh==5.2.5" "xatlas==0.0.11" "deodr==0.2.3" "transformers==5.27.1"
 )
 
 if [[ "${1:-}" == "--download-wheels" ]]; then
