@@ -7,8 +7,9 @@ import torch
 
 from textmesh4d.errors import RenderError
 from textmesh4d.geometry.primitives import grid, icosphere, torus, uv_sphere
+from textmesh4d.render.antialias import antialias
 from textmesh4d.render.camera import Cameras
-from textmesh4d.render.rasterizer import antialias, edge_topology, interpolate, rasterize
+from textmesh4d.render.rasterizer import edge_topology, interpolate, rasterize
 
 pytest.importorskip("numba", reason="the compiled CPU path needs numba")
 

@@ -10,8 +10,10 @@ import torch
 
 from textmesh4d.errors import RenderError
 from textmesh4d.geometry.primitives import box, grid
+from textmesh4d.render.antialias import antialias
 from textmesh4d.render.camera import Cameras
-from textmesh4d.render.rasterizer import antialias, edge_topology, interpolate, rasterize, texture
+from textmesh4d.render.rasterizer import edge_topology, interpolate, rasterize
+from textmesh4d.render.texture_sampling import texture
 
 H, W = 24, 32
 D64 = torch.float64

@@ -5,7 +5,7 @@ mesh, ``vertices`` (B,V,3)). The rasterizer (:mod:`.rasterizer`) runs on any dev
 PyTorch, and on CPU tensors through compiled kernels (:mod:`.cpu`) when numba
 imports; on CUDA tensors the nvdiffrast backend is used when ``nvdiffrast.torch`` imports.
 Differentiable w.r.t. vertices (interior pixels through the barycentrics, silhouettes
-through :func:`~.rasterizer.antialias`), vertex colors and texture.
+through :func:`~.antialias.antialias`), vertex colors and texture.
 """
 
 from __future__ import annotations
@@ -17,8 +17,10 @@ import torch
 from torch import Tensor
 
 from textmesh4d.errors import RenderError
-from textmesh4d.render import nvdiffrast_backend
+from textmesh4d.render import nvdiffrast_backend, texture_sampling
 from textmesh4d.render import rasterizer as raster
+from textmesh4d.render.antialias import MAX_WALK
+from textmesh4d.render.antialias import antialias as antialias_image
 from textmesh4d.render.buffers import RenderBuffers
 from textmesh4d.render.camera import Cameras
 from textmesh4d.render.rasterizer import Backend, Fragments, interpolate_fragments
@@ -255,7 +257,7 @@ def _render_compiled(
         uvs, uv_faces = verts.new_empty((0, 2)), faces.new_empty((0, 3))
     else:
         tex, uvs, uv_faces = textured
-        texels, levels = raster.mip_levels(tex, raster.MAX_MIP_LEVEL)
+        texels, levels = texture_sampling.mip_levels(tex, texture_sampling.MAX_MIP_LEVEL)
         size = (tex.shape[2], tex.shape[1])
     rgb, alpha, face_id = kernels.RenderPass.apply(
         hv,
@@ -276,7 +278,7 @@ def _render_compiled(
         _shade_consts(shading, ambient, kernels),
         (h, w),
         antialias,
-        raster.MAX_WALK,
+        MAX_WALK,
         pool,
         threads,
     )
@@ -359,7 +361,7 @@ def _render_fragments(
         if use_nvdiffrast:
             image = nvdiffrast_backend.antialias(image, frags, pos, faces)
         else:
-            image = raster.antialias(image, frags, pos, faces, backend=backend)
+            image = antialias_image(image, frags, pos, faces, backend=backend)
     return (
         image[..., :3],
         image[..., 3:],
@@ -451,4 +453,4 @@ def _texture_albedo(
     """(N,3) albedo per fragment looked up in the texture (trilinear, mip-mapped)."""
     tex, uvs, corner = textured
     uv, uv_dc, uv_dr = interpolate_fragments(uvs, frags, corner, derivatives=True, backend=backend)
-    return raster.texture(tex, uv, frags.view, uv_dc=uv_dc, uv_dr=uv_dr)
+    return texture_sampling.texture(tex, uv, frags.view, uv_dc=uv_dc, uv_dr=uv_dr)

@@ -16,8 +16,9 @@ from torch import Tensor, nn
 
 from textmesh4d.config import param
 from textmesh4d.geometry.poisson import PoissonSolver
+from textmesh4d.render.antialias import antialias
 from textmesh4d.render.camera import Cameras
-from textmesh4d.render.rasterizer import antialias, edge_topology, interpolate_fragments, rasterize
+from textmesh4d.render.rasterizer import edge_topology, interpolate_fragments, rasterize
 from textmesh4d.static.neus import NeuS
 
 

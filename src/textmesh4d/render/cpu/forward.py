@@ -19,7 +19,7 @@ silhouette pairs with the unblended colors of their two pixels (what the backwar
    one band later, in place (:func:`_blend_pairs`).
 
 The fragment path (``rasterizer.rasterize``, then shading, compositing and
-``rasterizer.antialias``, each a kernel with its own full-image inputs and outputs) stores
+``antialias.antialias``, each a kernel with its own full-image inputs and outputs) stores
 every covered pixel's face, barycentrics and color for all B views; this kernel keeps no
 fragment arrays and no intermediate images. Its images equal the fragment path's (to
 rounding), which the tests check against the PyTorch reference.
@@ -382,7 +382,7 @@ def _render_forward(
     shade (3,) float64: mode, gray, ambient (:func:`.shading._shade_color`); background
     (B,H,W,3); antialias: whether to blend silhouettes. A texture, when uv_faces (F,3) has
     rows, gives the albedo: uvs (T,2), texels (R,3) and levels (L,3) of
-    ``rasterizer.mip_levels`` with R/Σ level sizes views, tex_size (2,) level 0's (W, H).
+    ``texture_sampling.mip_levels`` with R/Σ level sizes views, tex_size (2,) level 0's (W, H).
     """
     n_faces = faces.shape[0]
     h, w = resolution[0], resolution[1]

@@ -359,7 +359,7 @@ class RenderPass(torch.autograd.Function):
     background (B,H,W,3) (may be broadcast), texels (R,3) the flattened mip pyramid of a
     texture or (0,3) — autograd on these six —, faces and topology (F,3) long, points
     (B|1,V,3) and eye (B,3) (the facing test), uvs (T,2) and uv_faces (F,3) long (0 rows:
-    no texture), levels (L,3) long and tex_size (2,) (W, H) of ``rasterizer.mip_levels``,
+    no texture), levels (L,3) long and tex_size (2,) (W, H) of ``texture_sampling.mip_levels``,
     consts (5,) near, far, 1/far, 1/near, cull, shade (3,) float64 mode, gray, ambient,
     resolution (H, W), antialias, max_walk, pool (a :class:`.buffers.RenderBuffers` for the
     images, or None), threads (the views are split into this many contiguous ranges, each

@@ -168,7 +168,7 @@ def _run_uv_planes(uvs, uv_faces, f, d0, d1, d2, q0, q1, q2, r0, r1, r2):
 @njit(cache=True, inline="always")
 def _uv_step(uvp, t, inv, sum_q, sum_r):
     """(u, v) at step t of a run with planes uvp (:func:`_run_uv_planes`) and 1/Σd = inv, and
-    their derivatives per pixel right (u, v) and down (u, v), as ``rasterizer.texture`` with
+    their derivatives per pixel right (u, v) and down (u, v), as ``texture_sampling.texture`` with
     the screen derivatives: ∂b_i/∂column = (q_i − b_i·Σq)/Σd, so ∂u/∂column =
     (Σ q_i·u_i − u·Σq)/Σd, and the same down with r (sum_q = Σq, sum_r = Σr)."""
     tu = (uvp[0] + t * uvp[1]) * inv
@@ -196,7 +196,7 @@ def _shift_uv_planes(uvp, col, row):
 @njit(cache=True, inline="always")
 def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
     """(lower level, upper level, weight of the upper one) of the trilinear lookup, as
-    ``rasterizer.texture``: level log2 of the larger screen footprint in level-0 texels
+    ``texture_sampling.texture``: level log2 of the larger screen footprint in level-0 texels
     (wt × ht), clamped to the pyramid of n_levels; (0, 0, 0) for a single level."""
     dt = type(udc)
     if n_levels < 2:
@@ -215,7 +215,7 @@ def _mip_choice(n_levels, wt, ht, udc, vdc, udr, vdr):
 @njit(cache=True, inline="always")
 def _texel_footprint(base, lw, lh, u, v):
     """The bilinear footprint of (u, v) in a level of lw × lh texels from texel row base
-    (wrap: repeat), as ``rasterizer.texture``: (fx, fy, the texel rows at (x0,y0), (x1,y0),
+    (wrap: repeat), as ``texture_sampling.texture``: (fx, fy, the texel rows at (x0,y0), (x1,y0),
     (x0,y1), (x1,y1), lw, lh)."""
     dt = type(u)
     x = u * dt(lw) - dt(0.5)
