@@ -27,7 +27,12 @@ import yaml
 from safetensors.torch import load_file
 
 from textmesh4d.guidance.base import GuidanceInput
-from textmesh4d.guidance.mvdream import TO_MVDREAM_WORLD, MVDreamConfig, mvdream_camera
+from textmesh4d.guidance.mvdream import (
+    TO_MVDREAM_WORLD,
+    MVDreamConfig,
+    ldm_unet_config,
+    mvdream_camera,
+)
 from textmesh4d.guidance.prompts import PromptConfig, PromptEmbeddings
 from textmesh4d.guidance.registry import build_guidance
 from textmesh4d.guidance.score_distillation import AttentionBackend
@@ -216,37 +221,13 @@ def test_fourdfy_weight_broadcast_differs_from_ours_only_for_several_videos():
 
 
 # ----------------------------------------------------------------------- MVDream-threestudio
-def ldm_to_diffusers_unet_config(params: dict) -> dict:
-    """The UNet2DConditionModel config of an ldm ``MultiViewUNetModel`` (``unet_config.params``;
-    num_head_channels set, legacy false, linear transformer projections, GroupNorm(32))."""
-    mc, mult = params["model_channels"], params["channel_mult"]
-    channels = [mc * m for m in mult]
-    attention = [2**level in params["attention_resolutions"] for level in range(len(mult))]
-    return {
-        "_class_name": "UNet2DConditionModel",
-        "sample_size": params["image_size"],
-        "in_channels": params["in_channels"],
-        "out_channels": params["out_channels"],
-        "block_out_channels": channels,
-        "layers_per_block": params["num_res_blocks"],
-        "down_block_types": ["CrossAttnDownBlock2D" if a else "DownBlock2D" for a in attention],
-        "up_block_types": ["CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(attention)],
-        "cross_attention_dim": params["context_dim"],
-        "attention_head_dim": [c // params["num_head_channels"] for c in channels],
-        "norm_num_groups": 32,
-        "use_linear_projection": params["use_linear_in_transformer"],
-        "flip_sin_to_cos": True,
-        "freq_shift": 0,
-    }
-
-
 def sd_folder_for(unet_params: dict, root: Path) -> Path:
     """A Stable Diffusion folder for MVDream's VAE/text encoder/schedule (the tiny SD ones;
     the latent-input run uses none of their weights) with a UNet config of ``unet_params``."""
     folder = root / "sd-base"
     shutil.copytree(DATA / "threestudio-sds" / "tiny-sd", folder)
     (folder / "unet" / "diffusion_pytorch_model.safetensors").unlink()
-    config = ldm_to_diffusers_unet_config(unet_params)
+    config = ldm_unet_config(unet_params)
     (folder / "unet" / "config.json").write_text(json.dumps(config))
     return folder
 
