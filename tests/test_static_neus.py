@@ -88,6 +88,40 @@ def test_inverse_std_starts_at_exp_3():
     assert math.isclose(float(NeuS(NeuSConfig()).inv_s().detach()), math.exp(3.0), rel_tol=1e-6)
 
 
+def test_checkpointed_training_render_equals_the_whole_render_and_its_gradients():
+    """Chunks with recomputed activations: the same jitter, values and parameter gradients."""
+
+    def run(train_chunk: int):
+        torch.manual_seed(0)
+        cfg = NeuSConfig()
+        cfg.encoding.hashgrid.levels, cfg.encoding.hashgrid.log2_hashmap_size = 4, 10
+        cfg.sdf.hidden = cfg.color.hidden = 16
+        cfg.render.num_samples, cfg.render.train_chunk_rays = 16, train_chunk
+        model = NeuS(cfg).double()
+        model.update_occupancy()
+        cams = Cameras.orbit(15.0, torch.tensor([0.0, 120.0]), 2.2, 40.0, (12, 12))
+        generator = torch.Generator().manual_seed(3)
+        out = model.render(cams.to(dtype=torch.float64), torch.ones(3), step=5, generator=generator)
+        loss = (out.rgb * torch.linspace(0, 1, 3, dtype=torch.float64)).sum() + out.eikonal
+        grads = torch.autograd.grad(loss, list(model.parameters()), allow_unused=True)
+        return out, grads, torch.rand(1, generator=generator)
+
+    whole, whole_grads, whole_next = run(0)
+    chunked, chunked_grads, chunked_next = run(100)  # 288 rays: chunks of 100, 100, 88
+    assert whole.samples == chunked.samples > 0
+    for name in ("rgb", "normal", "opacity", "depth"):
+        torch.testing.assert_close(
+            getattr(chunked, name), getattr(whole, name), rtol=1e-12, atol=1e-12
+        )
+    torch.testing.assert_close(chunked.eikonal, whole.eikonal, rtol=1e-12, atol=1e-12)
+    assert torch.equal(chunked_next, whole_next)  # the generator advanced the same way
+    assert any(g is not None and g.abs().sum() > 0 for g in whole_grads)
+    for a, b in zip(chunked_grads, whole_grads):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
 def test_camera_rays_pass_through_pixel_centers():
     cams = Cameras.orbit(
         torch.tensor([10.0, -30.0]), torch.tensor([20.0, 200.0]), 2.5, 35.0, (6, 9)

@@ -295,6 +295,11 @@ class NeuSRenderConfig:
     """Training steps between occupancy grid updates."""
     chunk_rays: int = param(8192, ge=1)
     """Rays rendered at once outside training (bounds memory)."""
+    train_chunk_rays: int = param(4096, ge=0)
+    """In training, renders of more rays than this go in chunks of this many rays whose
+    activations are recomputed in the backward pass (activation checkpointing) instead of
+    kept: a sample with its eikonal graph holds about 10 KiB, so 4 views of 256² hold about
+    70 GiB at once and about 2 GiB a chunk. 0: every ray at once, nothing recomputed."""
 
 
 @dataclass
@@ -440,17 +445,18 @@ class NeuS(nn.Module):
         *,
         step: int,
         generator: torch.Generator | None = None,
+        jitter: Tensor | None = None,
     ) -> RayRender:
         """Volume-render rays ``origins``, ``dirs`` (R,3) over ``background`` (R,3) or (3,).
 
-        With a ``generator`` (training) the samples are jittered within their sections and the
-        result keeps the graph for the eikonal term; without one the sections' midpoints are
-        used.
+        In training (a ``generator``, or the ``jitter`` (R,N) in [0, 1) it would draw) the
+        samples are jittered within their sections and the result keeps the graph for the
+        eikonal term; otherwise the sections' midpoints are used.
         """
         cfg = self.config.render
         n = cfg.num_samples
         r_count = origins.shape[0]
-        training = generator is not None
+        training = generator is not None or jitter is not None
         # chord of the bounding sphere: |o + t d|² = R²
         b = (origins * dirs).sum(-1)
         c = (origins * origins).sum(-1) - self.radius**2
@@ -461,7 +467,9 @@ class NeuS(nn.Module):
         t1 = (-b + root).clamp_min(0.0)
         hit = hit & (t1 > t0)
         delta = (t1 - t0) / n  # (R,)
-        if training:
+        if jitter is not None:
+            jitter = jitter.to(origins)
+        elif generator is not None:
             jitter = torch.rand(r_count, n, generator=generator, device=generator.device).to(
                 origins
             )
@@ -527,8 +535,10 @@ class NeuS(nn.Module):
     ) -> RayRender:
         """Render every pixel of ``cameras``: rgb/normal (B,H,W,3), opacity/depth (B,H,W,1).
 
-        ``background`` is (3,), (B,3) or (B,H,W,3). With a ``generator`` (training) all rays
-        go through at once and keep the graph; without it rays are rendered in chunks.
+        ``background`` is (3,), (B,3) or (B,H,W,3). With a ``generator`` (training) the rays
+        keep the graph: all at once up to ``train_chunk_rays``, else in checkpointed chunks
+        (the same jitter, drawn once for all rays; activations recomputed in the backward
+        pass). Without one rays are rendered in chunks of ``chunk_rays`` without a graph.
         """
         origins, dirs = camera_rays(cameras.to(dtype=self.variance.dtype))
         shape = origins.shape[:-1]
@@ -536,9 +546,11 @@ class NeuS(nn.Module):
         bg = bg.reshape(-1, 1, 1, 3) if bg.ndim == 2 else bg
         bg = bg.expand(shape + (3,)).reshape(-1, 3)
         o, d = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-        if generator is not None:
-            out = self.render_rays(o, d, bg, step=step, generator=generator)
-            parts = [out]
+        train_chunk = self.config.render.train_chunk_rays
+        if generator is not None and (train_chunk == 0 or o.shape[0] <= train_chunk):
+            parts = [self.render_rays(o, d, bg, step=step, generator=generator)]
+        elif generator is not None:
+            parts = self._render_checkpointed(o, d, bg, step, generator, train_chunk)
         else:
             chunk = self.config.render.chunk_rays
             parts = [
@@ -549,3 +561,40 @@ class NeuS(nn.Module):
         samples = sum(p.samples for p in parts)
         eikonal = sum(p.eikonal * p.samples for p in parts) / max(samples, 1)
         return RayRender(cat("rgb"), cat("normal"), cat("opacity"), cat("depth"), eikonal, samples)
+
+    def _render_checkpointed(
+        self,
+        origins: Tensor,
+        dirs: Tensor,
+        background: Tensor,
+        step: int,
+        generator: torch.Generator,
+        chunk: int,
+    ) -> list[RayRender]:
+        """Training render of rays (R,3) in chunks whose activations are recomputed in backward.
+
+        The jitter is drawn up front in one call, as the unchunked render draws it, so the
+        recomputation sees the same samples and the generator advances the same way.
+        """
+        from torch.utils.checkpoint import checkpoint
+
+        n = self.config.render.num_samples
+        jitter = torch.rand(origins.shape[0], n, generator=generator, device=generator.device)
+
+        def chunk_render(o: Tensor, d: Tensor, bg: Tensor, j: Tensor) -> tuple:
+            out = self.render_rays(o, d, bg, step=step, jitter=j)
+            return out.rgb, out.normal, out.opacity, out.depth, out.eikonal, out.samples
+
+        parts = []
+        for i in range(0, origins.shape[0], chunk):
+            rows = slice(i, i + chunk)
+            values = checkpoint(
+                chunk_render,
+                origins[rows],
+                dirs[rows],
+                background[rows],
+                jitter[rows],
+                use_reentrant=False,
+            )
+            parts.append(RayRender(*values))
+        return parts
