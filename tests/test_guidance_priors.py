@@ -201,6 +201,16 @@ class TestMVDream(GuidanceContract):
         assert ((elevation >= -1e-3) & (elevation <= 30.001)).all()
         assert proposal.view_ids.tolist() == [0, 1, 2, 3, 0, 1, 2, 3]
 
+    def test_proposed_resolution_grows_at_low_resolution_steps(self):
+        config = self.make_config()
+        config.cameras.render_resolution, config.cameras.low_resolution = 256, 64
+        config.cameras.low_resolution_steps = 5000
+        guidance = build_guidance(config, self.prompt)
+        sides = [guidance.propose_cameras(s, 4).cameras.resolution for s in (0, 4999, 5000)]
+        assert sides == [(64, 64), (64, 64), (256, 256)]
+        config.cameras.render_resolution = 32  # never above render_resolution
+        assert guidance.propose_cameras(0, 4).cameras.resolution == (32, 32)
+
 
 class TestMVDreamReconstruction(TestMVDream):
     def make_config(self):

@@ -355,7 +355,13 @@ class MVDreamCameraConfig:
     relative_radius: bool = True
     """Scale the distance by 1/tan(fov/2), so the object fills the same share of the image."""
     render_resolution: int = param(256, ge=8)
-    """Side of the square renders proposed."""
+    """Side of the square renders proposed from step ``low_resolution_steps`` on."""
+    low_resolution: int = param(64, ge=8)
+    """Side of the renders proposed before step ``low_resolution_steps`` (never above
+    ``render_resolution``). MVDream-threestudio renders 64² until step 5000, then 256²."""
+    low_resolution_steps: int = param(5000, ge=0)
+    """Static steps (NeuS, then refinement, counted as one sequence) rendered at
+    ``low_resolution`` first; 0: ``render_resolution`` from the start."""
 
 
 @flat_loading_keys
@@ -418,7 +424,8 @@ class MVDreamSDS(LatentScoreDistillation):
     def propose_cameras(
         self, step: int, batch: int, generator: torch.Generator | None = None
     ) -> CameraProposal:
-        """``batch`` cameras: batch / n_views objects, each seen from n_views evenly spaced azimuths."""
+        """``batch`` cameras: batch / n_views objects, each seen from n_views evenly spaced
+        azimuths, at ``low_resolution`` before step ``low_resolution_steps``."""
         v = self.config.n_views
         if batch % v:
             raise ConfigError(
@@ -427,6 +434,9 @@ class MVDreamSDS(LatentScoreDistillation):
         g = generator if generator is not None else self.generator
         c = self.config.cameras
         objects = batch // v
+        side = c.render_resolution
+        if step < c.low_resolution_steps:
+            side = min(c.low_resolution, side)
 
         def draw(lo: float, hi: float, n: int) -> Tensor:
             return lo + (hi - lo) * torch.rand(n, generator=g)
@@ -448,7 +458,7 @@ class MVDreamSDS(LatentScoreDistillation):
             azimuth.reshape(-1),
             distance.repeat_interleave(v),
             fov.repeat_interleave(v),
-            (c.render_resolution, c.render_resolution),
+            (side, side),
         )
         return CameraProposal(cameras, torch.arange(v).repeat(objects))
 

@@ -314,7 +314,9 @@ class StaticStage:
             and self.dof_samples is not None
         )
         step = self.step
-        cams, view_ids = self._views(step)
+        # camera proposals count NeuS and refinement steps as one sequence (MVDream's
+        # render resolution grows with it)
+        cams, view_ids = self._views(self.config.optim.steps + step)
         bg = self.background(len(cams))
         vertices = self.refiner.vertices()
         out = render_color_field(
