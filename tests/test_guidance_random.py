@@ -121,7 +121,7 @@ def test_init_random_is_seeded_and_follows_its_rules():
     assert weight.abs().max() <= bound
     # U(-b, b) has standard deviation b/√3; 120k draws put the estimate within 1 %
     assert abs(float(weight.detach().std()) / (bound / 3**0.5) - 1.0) < 0.01
-    assert abs(float(a[0].weight.std()) / 0.02 - 1.0) < 0.05
+    assert abs(float(a[0].weight.detach().std()) / 0.02 - 1.0) < 0.05
     assert torch.equal(a[1].bias, torch.zeros(300)) and torch.equal(a[2].weight, torch.ones(300))
     assert a[2].bias.abs().sum() == 0
 
