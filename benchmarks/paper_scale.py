@@ -173,12 +173,16 @@ def _error_text(exc: BaseException) -> str:
 
 
 def _count_neus_samples(neus, shapes: dict) -> None:
-    """Record the number of volume samples NeuS evaluates with gradient per step (before the
-    evaluation, so a step that runs out of memory still reports it)."""
+    """Count the volume samples NeuS evaluates per step: summed over the chunks of a chunked
+    render, a checkpointed chunk's recomputation in the backward counted again (``samples_calls``
+    tells the evaluations apart); counted before each evaluation, so a step that runs out of
+    memory still reports them."""
     evaluate = neus.sdf_and_gradient
+    seen = shapes.setdefault("neus", {"samples": 0, "samples_calls": 0})
 
     def counted(x, *args, **kwargs):
-        shapes["neus"] = {"samples": int(x.shape[0])}
+        seen["samples"] += int(x.shape[0])
+        seen["samples_calls"] += 1
         return evaluate(x, *args, **kwargs)
 
     neus.sdf_and_gradient = counted
@@ -247,8 +251,8 @@ def _build_and_step(row: dict, phase: str, cfg, device, steps: int, warmup: int,
         times.append(time.perf_counter() - t0)
         row["step_times"] = times
     row["step_seconds"] = statistics.median(times)
-    for seen in shapes.values():  # calls per step
-        for key in [k for k in seen if k.endswith("_calls")]:
+    for seen in shapes.values():  # counts per step
+        for key in [k for k in seen if k.endswith("_calls") or k == "samples"]:
             seen[key] = seen[key] / (warmup + steps)
 
 
@@ -344,7 +348,7 @@ def _shape_text(shapes: dict) -> str:
             parts.append(f"mesh {seen['faces']} faces")
             continue
         if name == "neus":
-            parts.append(f"NeuS {seen['samples']:,} samples")
+            parts.append(f"NeuS {seen['samples']:,.0f} samples")
             continue
         if "frames" not in seen:
             continue
