@@ -3,6 +3,7 @@ Chromium: it loads the GLB without console errors and the frame slider changes t
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -37,6 +38,25 @@ def waving_flag(frames: int = 8) -> MeshSequence:
         for i in range(frames)
     ]
     return MeshSequence(Mesh(v, f, uvs, uv_faces, tex), torch.stack(out), fps=12.0)
+
+
+@contextlib.contextmanager
+def viewer_page(url: str, problems: list[str], viewport: tuple[int, int] = (480, 360)):
+    """Headless Chromium showing the viewer at ``url`` once it has left its loading state;
+    console errors and page errors are appended to ``problems``."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(str(e)))
+            page.goto(url)
+            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
+            yield page
+        finally:
+            browser.close()
 
 
 def get(url: str) -> tuple[int, bytes]:
@@ -85,47 +105,34 @@ def test_server_serves_the_folder_and_three_only(tmp_path):
     not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
 )
 def test_page_plays_the_glb_in_headless_chromium(tmp_path):
-    from playwright.sync_api import sync_playwright
-
     glb = write_glb(waving_flag(8), tmp_path / "flag.glb")
     problems: list[str] = []
-    with serve(tmp_path) as server, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 480, "height": 360})
-            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(str(e)))
-            page.goto(server.url)
-            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
-            assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text(
-                "#status"
+    with serve(tmp_path) as server, viewer_page(server.url, problems) as page:
+        assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text("#status")
+        assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
+        assert page.inner_text("#status") == glb.name
+        page.click("#play")  # pause the playback
+        assert page.inner_text("#play") == "Play"
+
+        def shot(path: Path) -> np.ndarray:
+            page.wait_for_timeout(100)  # a few animation frames: the canvas shows the new state
+            return np.asarray(
+                Image.open(io.BytesIO(page.locator("#view canvas").screenshot(path=path))).convert(
+                    "RGB"
+                ),
+                float,
             )
-            assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
-            assert page.inner_text("#status") == glb.name
-            page.click("#play")  # pause the playback
-            assert page.inner_text("#play") == "Play"
 
-            def shot(path: Path) -> np.ndarray:
-                page.wait_for_timeout(100)  # a few animation frames: the canvas shows the new state
-                return np.asarray(
-                    Image.open(
-                        io.BytesIO(page.locator("#view canvas").screenshot(path=path))
-                    ).convert("RGB"),
-                    float,
-                )
-
-            page.fill("#frame", "0")
-            first = shot(tmp_path / "frame_0.png")
-            assert page.inner_text("#counter") == "frame 1 / 8"
-            page.fill("#frame", "4")
-            middle = shot(tmp_path / "frame_4.png")
-            assert page.inner_text("#counter") == "frame 5 / 8"
-            page.fill("#frame", "0")
-            again = shot(tmp_path / "frame_0_again.png")
-            page.check("#wireframe")
-            wire = shot(tmp_path / "wireframe.png")
-        finally:
-            browser.close()
+        page.fill("#frame", "0")
+        first = shot(tmp_path / "frame_0.png")
+        assert page.inner_text("#counter") == "frame 1 / 8"
+        page.fill("#frame", "4")
+        middle = shot(tmp_path / "frame_4.png")
+        assert page.inner_text("#counter") == "frame 5 / 8"
+        page.fill("#frame", "0")
+        again = shot(tmp_path / "frame_0_again.png")
+        page.check("#wireframe")
+        wire = shot(tmp_path / "wireframe.png")
     assert problems == []
     background = np.array([0xD8, 0xD8, 0xD8], float)
     assert (np.abs(first - background).sum(-1) > 30).mean() > 0.05  # the mesh is in the picture
@@ -141,8 +148,6 @@ def test_page_plays_the_glb_in_headless_chromium(tmp_path):
     not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
 )
 def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
-    from playwright.sync_api import sync_playwright
-
     from textmesh4d.export.gltf_skin import write_skinned_glb
     from textmesh4d.export.rig import RigConfig, rig_sequence
 
@@ -150,44 +155,33 @@ def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
     rig = rig_sequence(seq, RigConfig(bones=4, iterations=10, threads=1))
     glb = write_skinned_glb(seq, rig, tmp_path / "flag_skinned.glb")
     problems: list[str] = []
-    with serve(glb) as server, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 480, "height": 360})
-            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(str(e)))
-            page.goto(server.url)
-            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
-            assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text(
-                "#status"
-            )
-            assert page.evaluate("viewer.skinned") is True
-            assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
-            assert page.evaluate("viewer.bones") == rig.num_bones + 1  # and the root joint
-            assert page.is_enabled("#bones") and not page.is_checked("#bones")
-            page.click("#play")  # pause the playback
+    with serve(glb) as server, viewer_page(server.url, problems) as page:
+        assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text("#status")
+        assert page.evaluate("viewer.skinned") is True
+        assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.fps") == 12.0
+        assert page.evaluate("viewer.bones") == rig.num_bones + 1  # and the root joint
+        assert page.is_enabled("#bones") and not page.is_checked("#bones")
+        page.click("#play")  # pause the playback
 
-            def shot() -> np.ndarray:
-                page.wait_for_timeout(100)
-                data = page.locator("#view canvas").screenshot()
-                return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), float)
+        def shot() -> np.ndarray:
+            page.wait_for_timeout(100)
+            data = page.locator("#view canvas").screenshot()
+            return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), float)
 
-            page.fill("#frame", "0")
-            first = shot()
-            page.fill("#frame", "4")
-            middle = shot()
-            assert page.inner_text("#counter") == "frame 5 / 8"
-            page.fill("#frame", "0")
-            again = shot()
-            page.check("#bones")
-            bones = shot()
-            # three.js's own skinning of every keyframe is the rig's frame
-            skinned = []
-            for i in range(8):
-                page.evaluate(f"viewer.setFrame({i})")
-                skinned.append(page.evaluate("viewer.skinnedPositions()"))
-        finally:
-            browser.close()
+        page.fill("#frame", "0")
+        first = shot()
+        page.fill("#frame", "4")
+        middle = shot()
+        assert page.inner_text("#counter") == "frame 5 / 8"
+        page.fill("#frame", "0")
+        again = shot()
+        page.check("#bones")
+        bones = shot()
+        # three.js's own skinning of every keyframe is the rig's frame
+        skinned = []
+        for i in range(8):
+            page.evaluate(f"viewer.setFrame({i})")
+            skinned.append(page.evaluate("viewer.skinnedPositions()"))
     assert problems == []
     background = np.array([0xD8, 0xD8, 0xD8], float)
     assert (np.abs(first - background).sum(-1) > 30).mean() > 0.05  # the mesh is in the picture
@@ -250,8 +244,6 @@ def test_a_built_wheel_carries_a_working_viewer(tmp_path):
     import sys
     import zipfile
 
-    from playwright.sync_api import sync_playwright
-
     # build from a copy: pip builds in the source tree, and a stale build/ there would hide
     # a file missing from the list
     root = Path(__file__).resolve().parents[1]
@@ -279,16 +271,10 @@ def test_a_built_wheel_carries_a_working_viewer(tmp_path):
     viewer_dir = tmp_path / "wheel" / "textmesh4d" / "viewer_dist"
     write_glb(waving_flag(4), tmp_path / "glb" / "flag.glb")
     problems: list[str] = []
-    with serve(tmp_path / "glb", viewer_dir=viewer_dir) as server, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 320, "height": 240})
-            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(str(e)))
-            page.goto(server.url)
-            page.wait_for_function("document.body.dataset.state !== 'loading'", timeout=20_000)
-            assert page.evaluate("document.body.dataset.state") == "ready"
-            assert page.evaluate("viewer.frames") == 4
-        finally:
-            browser.close()
+    with (
+        serve(tmp_path / "glb", viewer_dir=viewer_dir) as server,
+        viewer_page(server.url, problems, viewport=(320, 240)) as page,
+    ):
+        assert page.evaluate("document.body.dataset.state") == "ready"
+        assert page.evaluate("viewer.frames") == 4
     assert problems == []
