@@ -11,6 +11,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import json
+import mmap
 import os
 import weakref
 
@@ -268,8 +269,12 @@ def test_config_json_with_the_old_flat_keys_loads():
 def test_phase_memory_reports_each_phase_peak():
     memory = PhaseMemory("cpu")
     memory.start("big")
-    block = torch.ones(256 * 2**20 // 4)  # 256 MiB, every page written
-    del block
+    # 256 MiB of fresh anonymous pages, every page written (a tensor could come from heap
+    # pages an earlier test left resident, and then not raise the peak at all)
+    block = mmap.mmap(-1, 256 * 2**20)
+    for offset in range(0, len(block), mmap.PAGESIZE):
+        block[offset] = 1
+    block.close()
     memory.start("small")
     memory.stop()
     big, small = memory.phases["big"], memory.phases["small"]
