@@ -29,12 +29,11 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from textmesh4d.config import param
 from textmesh4d.errors import ConfigError, ModelNotAvailableError
-from textmesh4d.guidance.attention import MathAttnProcessor, math_attention
+from textmesh4d.guidance.attention import MathAttnProcessor
 from textmesh4d.guidance.base import CameraProposal, GuidanceInput, GuidanceOutput
 from textmesh4d.guidance.loading import ModelLoadingConfig, flat_loading_keys
 from textmesh4d.guidance.models import load_diffusion_components, resolve_file, resolve_folder
@@ -85,15 +84,18 @@ def mvdream_camera(c2w: Tensor) -> Tensor:
 class MultiViewAttnProcessor:
     """Self-attention over the tokens of all ``num_views`` views of each object.
 
-    Hidden states (B·V, N, C), views of one object contiguous, are attended to as (B, V·N, C)
-    and split back; with ``encoder_hidden_states`` given (cross-attention) each view attends
-    on its own, as the standard processor does. The kernel is torch's SDPA, or with ``math``
-    :func:`~textmesh4d.guidance.attention.math_attention` (the original code's numerics).
+    Hidden states (B·V, N, C), views of one object contiguous, are folded to (B, V·N, C) for
+    ``inner`` — plain attention over the folded tokens: torch's SDPA (diffusers'
+    ``AttnProcessor2_0``) by default, or :class:`~textmesh4d.guidance.attention.MathAttnProcessor`
+    (the original code's numerics) — and unfolded; with ``encoder_hidden_states`` given
+    (cross-attention) each view attends on its own.
     """
 
-    def __init__(self, num_views: int = 4, math: bool = False) -> None:
+    def __init__(self, num_views: int = 4, inner=None) -> None:
+        from diffusers.models.attention_processor import AttnProcessor2_0
+
         self.num_views = num_views
-        self.math = math
+        self.inner = inner if inner is not None else AttnProcessor2_0()
 
     def __call__(
         self,
@@ -104,35 +106,16 @@ class MultiViewAttnProcessor:
         temb=None,
         **kwargs,
     ) -> Tensor:
-        residual = hidden_states
-        views = self.num_views if encoder_hidden_states is None else 1
+        if encoder_hidden_states is not None:
+            return self.inner(attn, hidden_states, encoder_hidden_states, attention_mask, temb)
+        views = self.num_views
         bv, n, c = hidden_states.shape
         if bv % views:
             raise ConfigError(
                 f"multi-view attention needs a batch that is a multiple of {views} views, got {bv}"
             )
-        x = hidden_states.reshape(bv // views, views * n, c)
-        context = x if encoder_hidden_states is None else encoder_hidden_states
-        if encoder_hidden_states is not None and attn.norm_cross:
-            context = attn.norm_encoder_hidden_states(context)
-        q, k, v = attn.to_q(x), attn.to_k(context), attn.to_v(context)
-        if self.math:
-            out = math_attention(q, k, v, attn.heads, attn.scale)
-            out = attn.to_out[1](attn.to_out[0](out)).reshape(bv, n, -1)
-            return (
-                out + residual if attn.residual_connection else out
-            ) / attn.rescale_output_factor
-        heads = attn.heads
-        head_dim = k.shape[-1] // heads
-        q, k, v = (y.reshape(y.shape[0], -1, heads, head_dim).transpose(1, 2) for y in (q, k, v))
-        if attn.norm_q is not None:
-            q, k = attn.norm_q(q), attn.norm_k(k)
-        out = F.scaled_dot_product_attention(q, k, v, scale=attn.scale)
-        out = out.transpose(1, 2).reshape(x.shape[0], -1, heads * head_dim).to(q.dtype)
-        out = attn.to_out[1](attn.to_out[0](out)).reshape(bv, n, -1)
-        if attn.residual_connection:
-            out = out + residual
-        return out / attn.rescale_output_factor
+        folded = hidden_states.reshape(bv // views, views * n, c)
+        return self.inner(attn, folded, None, attention_mask, temb).reshape(bv, n, -1)
 
 
 def set_multiview_attention(unet: torch.nn.Module, num_views: int) -> None:
@@ -141,7 +124,9 @@ def set_multiview_attention(unet: torch.nn.Module, num_views: int) -> None:
     Each keeps the kernel set before: :class:`MathAttnProcessor` layers get the math kernel.
     """
     processors = {
-        name: MultiViewAttnProcessor(num_views, isinstance(processor, MathAttnProcessor))
+        name: MultiViewAttnProcessor(
+            num_views, processor if isinstance(processor, MathAttnProcessor) else None
+        )
         if name.endswith("attn1.processor")
         else processor
         for name, processor in unet.attn_processors.items()
