@@ -378,7 +378,9 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
                 page.wait_for_timeout(150)
             assert seen[-1].startswith("done: a-corgi-wagging-its-tail-"), seen
             assert len(seen) >= 3, seen  # the text changed at least twice on the way
-            assert any(s.startswith("running: static neus step") for s in seen), seen
+            # a running state was shown (which one depends on the machine's speed: the page
+            # polls, and a tiny NeuS phase can end between two polls)
+            assert any(s.startswith("running: static") for s in seen), seen
             assert shot_running, seen
             (run,) = [p for p in runs.iterdir() if p.name.startswith("a-corgi")]
 
