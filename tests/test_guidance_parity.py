@@ -44,13 +44,7 @@ DATA = Path(__file__).parent / "data" / "sds-reference"
 TOL = 1e-5
 
 
-@pytest.fixture(autouse=True)
-def _offline_one_thread(monkeypatch):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("offline_one_thread")
 
 
 def rel(ours: torch.Tensor, ref: torch.Tensor) -> float:

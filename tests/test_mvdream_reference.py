@@ -50,13 +50,7 @@ SCHEDULE_BUFFERS = (
 )
 
 
-@pytest.fixture(autouse=True)
-def _offline_one_thread(monkeypatch):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("offline_one_thread")
 
 
 def tiny_unet(tmp_path: Path, attention: AttentionBackend):
