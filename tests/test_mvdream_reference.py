@@ -6,6 +6,11 @@ its inputs and outputs for 2 objects × 4 views, the 16-vector camera input of 8
 every key and shape of the full-size ``sd-v2.1-base-4view`` UNet. Everything goes through
 the code the pipeline uses: ``build_guidance`` → ``load_mvdream_components`` →
 ``build_mvdream_unet`` → ``convert_ldm_unet``.
+
+The fixture's outputs were computed on another machine: in float32 they agree with ours to
+the reordering of fp32 sums by the instruction set and thread count (MKL, oneDNN), within
+bounds set at ≥ 4× the largest error ``benchmarks/isa_spread.py`` measured (tables in the
+tests' docstrings). Bit for bit holds only between two of our own runs in one process.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from safetensors.torch import load_file
 from textmesh4d.errors import ModelNotAvailableError
 from textmesh4d.guidance.mvdream import (
     TO_MVDREAM_WORLD,
+    MultiViewAttnProcessor,
     MVDreamConfig,
     build_mvdream_unet,
     ldm_unet_config,
@@ -50,7 +56,24 @@ SCHEDULE_BUFFERS = (
 )
 
 
-pytestmark = pytest.mark.usefixtures("offline_one_thread")
+#: max |ours − MVDream's| of the tiny UNet's ε (values of order 1), fp32 reordering only:
+#: 6.1× the largest measured, 8.23e-6 (SDPA, AVX-512).
+EPS_TOL = 5e-5
+#: the same in float64 (the timestep sinusoid is float32 in both): 8.3× of 1.20e-14.
+EPS64_TOL = 1e-13
+#: a wrong variant misses the bound by at least this factor (smallest measured miss: 2600×).
+MARGIN = 100.0
+#: quantities with a bound of their own; every other one has its comparison's. The camera
+#: ones: unit-length rows in float32 (ulp 6e-8; 1.19e-7 measured, 8.4×), matrices in float64
+#: (2.2e-16 measured).
+QUANTITY_BOUNDS = {
+    "eps_float64": EPS64_TOL,
+    "camera_vector": 1e-6,
+    "camera_vector_float32": 1e-6,
+    "cam2world_float64": 1e-12,
+}
+
+pytestmark = [pytest.mark.usefixtures("offline_one_thread"), pytest.mark.reference_fixture]
 
 
 def tiny_unet(tmp_path: Path, attention: AttentionBackend):
@@ -82,49 +105,106 @@ def run(unet, io, dtype=torch.float32):
         ).sample
 
 
+def max_abs(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).abs().max())
+
+
+def attention_across_objects(unet) -> None:
+    """Every multi-view self-attention folds all 8 views of the batch into one object."""
+    for processor in unet.attn_processors.values():
+        if isinstance(processor, MultiViewAttnProcessor):
+            processor.num_views = 8
+
+
+#: Deliberate regressions of the tiny UNet's inputs or wiring (in the test, not src/):
+#: each object's cameras turned by +90° in azimuth (get_camera's 4 views are 90° apart,
+#: so view k gets view k+1's camera), and self-attention across the 2 objects.
+WRONG = ("azimuth_plus_90", "cross_object_attention")
+
+
+def tiny_errors(tmp: Path, wrong: str | None = None) -> dict[str, float]:
+    """max |ε − MVDream's ε| of the SDPA and math kernels in float32, SDPA in float64."""
+    io = dict(load_file(DATA / "tiny-4view-io.safetensors"))
+    if wrong == "azimuth_plus_90":
+        io["camera"] = io["camera"].reshape(2, 4, 16).roll(-1, dims=1).reshape(8, 16)
+    errors, unets = {}, {}
+    for backend in (AttentionBackend.SDPA, AttentionBackend.MATH):
+        unets[backend] = unet = tiny_unet(tmp / backend.value, backend)
+        if wrong == "cross_object_attention":
+            attention_across_objects(unet)
+        errors[f"eps_{backend.value}"] = max_abs(run(unet, io), io["eps"])
+    # SDPA: the math kernel takes q·kᵀ in float32 whatever the dtype, as ldm's does
+    sdpa64 = run(unets[AttentionBackend.SDPA], io, torch.float64)
+    errors["eps_float64"] = max_abs(sdpa64, io["eps_float64"])
+    return errors
+
+
+def bound(quantity: str, default: float = EPS_TOL) -> float:
+    return QUANTITY_BOUNDS.get(quantity, default)
+
+
 def test_tiny_checkpoint_output_equals_mvdream(tmp_path):
-    io = load_file(DATA / "tiny-4view-io.safetensors")
-    unet = tiny_unet(tmp_path, AttentionBackend.SDPA)
-    # float64: the same function as MVDream's (float32 sinusoid in both) to rounding
-    assert (run(unet, io, torch.float64) - io["eps_float64"]).abs().max() <= 1e-12
-    # float32 with torch's SDPA kernels: 5.9e-6 here (MVDream's own 2-thread runs: 4.2e-6)
-    assert (run(unet, io) - io["eps"]).abs().max() <= 1e-4
+    """The tiny UNet's ε against MVDream's own, to fp32 reordering ≤ EPS_TOL with either
+    attention kernel (MVDream's own 2-thread runs differ from its 1-thread run by 4.2e-6);
+    float64 to ≤ EPS64_TOL. TABLE"""
+    errors = tiny_errors(tmp_path)
+    over = {k: v for k, v in errors.items() if not v <= bound(k)}
+    assert not over, over
 
 
-def test_tiny_checkpoint_is_bit_exact_with_the_math_attention(tmp_path):
-    io = load_file(DATA / "tiny-4view-io.safetensors")
-    unet = tiny_unet(tmp_path, AttentionBackend.MATH)
-    assert torch.equal(run(unet, io), io["eps"])
+@pytest.mark.parametrize("wrong", WRONG)
+def test_tiny_checkpoint_wrong_variant_misses_the_bound(tmp_path, wrong):
+    errors = tiny_errors(tmp_path, wrong)
+    short = {k: v for k, v in errors.items() if not v >= MARGIN * bound(k)}
+    assert not short, short
 
 
 def test_tiny_checkpoint_mixes_the_four_views_of_one_object_only(tmp_path):
+    """Moving view 1 of object 0 changes the other views of object 0 far beyond rounding and
+    object 1 not at all: ours against ours in one process, bit for bit."""
     io = load_file(DATA / "tiny-4view-io.safetensors")
     unet = tiny_unet(tmp_path, AttentionBackend.MATH)
     moved = dict(io)
     moved["x"] = io["x"].clone()
     moved["x"][1] += torch.randn(io["x"][1].shape, generator=torch.Generator().manual_seed(0))
-    change = (run(unet, moved) - io["eps"]).abs().amax(dim=(1, 2, 3))
-    assert (change[[0, 2, 3]] > 1e-3).all()  # the other views of object 0 see view 1
+    still = run(unet, io)
+    assert max_abs(still, io["eps"]) <= EPS_TOL
+    change = (run(unet, moved) - still).abs().amax(dim=(1, 2, 3))
+    assert (change[[0, 2, 3]] > MARGIN * EPS_TOL).all()  # the other views of object 0 see view 1
     assert torch.equal(change[4:], torch.zeros(4))  # object 1 does not
+    attention_across_objects(unet)  # a wrong grouping lets object 1 see it too
+    change = (run(unet, moved) - run(unet, io)).abs().amax(dim=(1, 2, 3))
+    assert (change[4:] > MARGIN * EPS_TOL).all()
 
 
-def test_our_cameras_give_mvdreams_camera_vectors():
-    """cameras.json's 8 cameras (MVDream's get_camera, elevation 15 and 30) are our orbit
-    cameras at the same elevation, azimuth − 90° and distance: our azimuth 0 (+Z) is
-    MVDream's azimuth 90 (+X of its +Y-up world), MVDream's azimuth 0 is our −90."""
+def camera_errors(tmp: Path | None = None, wrong: str | None = None) -> dict[str, float]:
+    """cameras.json's 8 cameras against ours: max |difference| of the UNet's 16-vectors
+    (float64 and float32 orbits) and of the float64 cam2world matrices."""
     data = json.loads((DATA / "cameras.json").read_text())["cameras"]
     elevation = torch.tensor([c["elevation_deg"] for c in data], dtype=torch.float64)
     azimuth = torch.tensor([c["azimuth_deg"] for c in data], dtype=torch.float64)
     distance = torch.tensor([c["distance"] for c in data], dtype=torch.float64)
     ours = Cameras.orbit(elevation, azimuth - 90.0, distance)
     expected = torch.tensor([c["unet_camera_vector"] for c in data])
-    assert (mvdream_camera(ours.c2w).float() - expected).abs().max() <= 1e-6
     blender = torch.tensor([c["cam2world_blender"] for c in data], dtype=torch.float64)
     to_mvdream = torch.tensor(TO_MVDREAM_WORLD, dtype=torch.float64)
-    assert (to_mvdream @ ours.c2w - blender).abs().max() <= 1e-12
     # and in float32, as the guidance computes it
     ours32 = Cameras.orbit(elevation.float(), azimuth.float() - 90.0, distance.float())
-    assert (mvdream_camera(ours32.c2w) - expected).abs().max() <= 1e-6
+    return {
+        "camera_vector": max_abs(mvdream_camera(ours.c2w).float(), expected),
+        "cam2world_float64": max_abs(to_mvdream @ ours.c2w, blender),
+        "camera_vector_float32": max_abs(mvdream_camera(ours32.c2w), expected),
+    }
+
+
+def test_our_cameras_give_mvdreams_camera_vectors():
+    """cameras.json's 8 cameras (MVDream's get_camera, elevation 15 and 30) are our orbit
+    cameras at the same elevation, azimuth − 90° and distance: our azimuth 0 (+Z) is
+    MVDream's azimuth 90 (+X of its +Y-up world), MVDream's azimuth 0 is our −90.
+    CAMERA_TABLE"""
+    errors = camera_errors()
+    over = {k: v for k, v in errors.items() if not v <= bound(k)}
+    assert not over, over
 
 
 def test_sd_and_mvdream_agree_on_the_front():
@@ -194,3 +274,11 @@ def test_mvdreams_ldm_config_is_sd21_bases_unet_at_256_pixels():
     ours = ldm_unet_config(params)
     base = sd21_base_unet_config()
     assert {k: v for k, v in ours.items() if base.get(k) != v} == {"sample_size": 32}
+
+
+#: name → (measure(tmp, wrong) → {quantity: error}, the bound of quantities not in
+#: QUANTITY_BOUNDS): what benchmarks/isa_spread.py runs.
+MEASUREMENTS = {
+    "mvdream-tiny-unet": (tiny_errors, EPS_TOL),
+    "mvdream-cameras": (camera_errors, 1e-6),
+}
