@@ -53,9 +53,10 @@ def finished(tmp_path_factory):
 
 
 def test_generate_cpu_tiny_writes_every_export_and_the_metrics(finished):
+    # no speed bound (benchmarks/ measure speed; a loaded machine is slow): `seconds` only
+    # bounds the stage times the run books
     result, seconds = finished
     run = result.run_dir
-    assert seconds < 60
     for fmt in ("glb", "usd", "obj", "mp4", "gif", "png"):
         assert result.exports[fmt].exists(), fmt
     frames = result.frames
