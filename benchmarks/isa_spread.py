@@ -174,10 +174,18 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--isa", action="append", choices=[*ISAS, "native"])
     parser.add_argument("--threads", type=int, action="append")
+    parser.add_argument(
+        "--docstring", action="store_true", help="one table per comparison, for the tests"
+    )
+    parser.add_argument("--load", type=Path, help="format a saved --json report, run nothing")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(child(args.threads[0])))
+        return
+    if args.load:
+        report = json.loads(args.load.read_text())
+        print_docstrings(report) if args.docstring else print_table(report)
         return
     flags = cpu_flags()
     isas = args.isa or [*ISAS, "native"]
@@ -212,26 +220,69 @@ def main() -> None:
     }
     if args.json:
         print(json.dumps(report, indent=1))
-        return
-    print(f"{report['date']}  {report['cpu']}  (skipped: {skipped or 'none'})")
+    elif args.docstring:
+        print_docstrings(report)
+    else:
+        print_table(report)
+    low = [r for r in rows if r["bound_over_max"] is not None and r["bound_over_max"] < 4]
+    if low:
+        names = [f"{r['comparison']}:{r['quantity']}" for r in low]
+        raise SystemExit(f"bound(s) under 4× the largest error: {names}")
+
+
+def print_docstrings(report: dict) -> None:
+    """Per comparison: max error per ISA/threads and the bound, as the tests' docstrings
+    quote them."""
+    avx512 = "AVX-512" if report["cpu_avx512f"] else "no AVX-512"
+
+    def same_as_capped(name: str) -> bool:  # native/n: the best ISA's column, uncapped
+        best = next(
+            (
+                f"{i}/{name[7:]}"
+                for i in ("avx512", "avx2")
+                if f"{i}/{name[7:]}" in report["configs"]
+            ),
+            None,
+        )
+        return best is not None and all(
+            r["errors"][name] == r["errors"][best] for r in report["rows"]
+        )
+
+    names = [n for n in report["configs"] if not (n.startswith("native/") and same_as_capped(n))]
+    note = "" if len(names) == len(report["configs"]) else " (uncapped: the same)"
+    by_comparison: dict[str, list[dict]] = {}
+    for row in report["rows"]:
+        by_comparison.setdefault(row["comparison"], []).append(row)
+    for label, rows in by_comparison.items():
+        print(f"--- {label}")
+        print(
+            f"    isa_spread.py, {report['date'][:10]}, {report['cpu']} ({avx512}); cap/threads{note}:"
+        )
+        width = max(len(r["quantity"]) for r in rows)
+        print("    " + " " * width + " " + " ".join(f"{n:>8s}" for n in names) + "   bound")
+        for r in rows:
+            cells = " ".join(f"{r['errors'][n]:8.1e}" for n in names)
+            print(f"    {r['quantity']:{width}s} {cells}  {r['bound']:6.0e}")
+
+
+def print_table(report: dict) -> None:
+    rows = report["rows"]
+    print(f"{report['date']}  {report['cpu']}  (skipped: {report['skipped_isas'] or 'none'})")
     for c, info in report["configs"].items():
         print(
             f"  {c:10s} torch {info['capability']:8s} oneDNN conv {info['onednn_convolution']:22s}"
             f" MKL sgemm digest {info['mkl_gemm_digest']}"
         )
-    names = list(runs)
+    names = list(report["configs"])
     print("| comparison | quantity | " + " | ".join(names) + " | max | bound | bound/max |")
     print("|---|---|" + "---:|" * (len(names) + 3))
     for row in rows:
         cells = " | ".join(f"{row['errors'][c]:.1e}" for c in names)
-        ratio = f"{row['bound_over_max']:.0f}×" if row["bound_over_max"] else "exact"
+        ratio = f"{row['bound_over_max']:.0f}×" if row["bound_over_max"] else "0 measured"
         print(
             f"| {row['comparison']} | {row['quantity']} | {cells} | {row['max']:.1e} |"
             f" {row['bound']:.0e} | {ratio} |"
         )
-    low = [r for r in rows if r["bound_over_max"] is not None and r["bound_over_max"] < 4]
-    if low:
-        raise SystemExit(f"{len(low)} bound(s) under 4× the largest error")
 
 
 if __name__ == "__main__":

@@ -14,9 +14,17 @@ order, what is left is fp32 reordering: MKL's matrix products and oneDNN's convo
 sum in an order that depends on the instruction set (SSE4.1, AVX2, AVX-512) and the thread
 count. Every comparison is ‖ours − reference‖ / ‖reference‖ ≤ a bound set at ≥ 4× the
 largest error measured over ``ATEN_CPU_CAPABILITY`` × MKL/oneDNN caps × 1 and 2 threads by
-``benchmarks/isa_spread.py`` (tables in each test's docstring). The ``test_wrong_*`` tests
-show that the bounds still catch a real regression: a missing w(t), a wrong guidance scale,
-a camera azimuth 90° off, self-attention across objects each miss every bound by ≥ 100×.
+``benchmarks/isa_spread.py`` (tables in each test's docstring; "default" is torch's
+SSE path with oneDNN at SSE4.1 and MKL at SSE4.2). On the AMD CPU measured, MKL gives the
+same sgemm bits under its AVX2 and AVX512 caps (it takes them on Intel CPUs only), so
+Intel's AVX-512 MKL kernels are not in the tables; the bounds' ≥ 5× headroom on the
+gradients is for them.
+
+The ``test_wrong_*`` tests show that the bounds still catch a real regression: a missing
+w(t) or a halved guidance scale misses every bound by ≥ MARGIN = 100× (≥ 242× measured). A
+camera 90° off and self-attention across objects are caught by the MVDream tests (see
+``test_wrong_mvdream_variant_misses_the_bounds``; test_mvdream_reference.py's 4-view
+fixture misses its ε bound under either by ≥ 2600×).
 """
 
 from __future__ import annotations
@@ -212,12 +220,29 @@ def threestudio_rgb_errors(tmp: Path, wrong: str | None = None) -> dict[str, flo
 
 
 def test_threestudio_sds_latent_gradient(tmp_path):
-    """threestudio's latent-input SDS step, to fp32 reordering ≤ TOL (table: TABLE)."""
+    """threestudio's latent-input SDS step, to fp32 reordering ≤ TOL = 5e-4 (ᾱ: TABLE_TOL).
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                   default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod  1.2e-07  1.2e-07  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    dloss_dlatents  4.0e-05  4.1e-05  0.0e+00  3.4e-05  4.4e-05  4.4e-05   5e-04
+    grad            4.0e-05  4.1e-05  3.1e-08  3.4e-05  4.4e-05  4.4e-05   5e-04
+    loss            1.9e-06  1.5e-06  0.0e+00  2.0e-06  2.7e-06  3.1e-06   5e-04
+    grad_norm       9.1e-07  7.1e-07  0.0e+00  1.0e-06  1.4e-06  1.5e-06   5e-04
+    """
     assert_within(threestudio_latent_errors(tmp_path), TOL)
 
 
 def test_threestudio_sds_rgb_gradient(tmp_path):
-    """threestudio's RGB-input SDS step through the VAE, to fp32 reordering ≤ TOL."""
+    """threestudio's RGB-input SDS step through the VAE, to fp32 reordering ≤ TOL = 5e-4.
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                    default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod   1.2e-07  1.2e-07  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    encoded_latents  2.6e-07  5.5e-06  0.0e+00  5.5e-06  3.6e-08  5.5e-06   5e-04
+    dloss_drgb       4.0e-05  5.9e-05  0.0e+00  5.9e-05  4.3e-05  6.4e-05   5e-04
+    loss             3.0e-06  3.2e-06  0.0e+00  1.6e-06  0.0e+00  8.4e-07   5e-04
+    """
     assert_within(threestudio_rgb_errors(tmp_path), TOL)
 
 
@@ -264,12 +289,27 @@ def fourdfy_rgb_errors(tmp: Path, wrong: str | None = None) -> dict[str, float]:
 
 
 def test_fourdfy_video_sds_latent_gradient(tmp_path):
-    """4D-fy's latent-input video SDS step, to fp32 reordering ≤ TOL."""
+    """4D-fy's latent-input video SDS step, to fp32 reordering ≤ TOL = 5e-4.
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                   default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod  1.2e-07  1.2e-07  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    grad            6.1e-05  6.1e-05  3.6e-08  6.1e-05  6.7e-05  6.6e-05   5e-04
+    loss            4.9e-06  8.5e-07  0.0e+00  1.1e-06  2.8e-06  7.7e-07   5e-04
+    """
     assert_within(fourdfy_latent_errors(tmp_path), TOL)
 
 
 def test_fourdfy_video_sds_rgb_gradient(tmp_path):
-    """4D-fy's RGB-input video SDS step through the VAE, to fp32 reordering ≤ TOL."""
+    """4D-fy's RGB-input video SDS step through the VAE, to fp32 reordering ≤ TOL = 5e-4.
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                    default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod   1.2e-07  1.2e-07  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    encoded_latents  3.0e-07  4.0e-06  0.0e+00  4.0e-06  3.7e-08  4.0e-06   5e-04
+    dloss_drgb       5.9e-05  6.8e-05  0.0e+00  7.1e-05  6.1e-05  7.0e-05   5e-04
+    loss             5.8e-07  3.9e-07  0.0e+00  3.9e-07  9.6e-08  2.1e-06   5e-04
+    """
     assert_within(fourdfy_rgb_errors(tmp_path), TOL)
 
 
@@ -315,7 +355,16 @@ def test_fourdfy_weight_broadcast_differs_from_ours_only_for_several_videos(tmp_
     up with the channel axis; ours weights each video by its own t, so a batch of videos
     gets what 4D-fy gives each video on its own (the B = 1 tests above), to the rounding of
     a batch of 4 through the UNet3D (≤ BATCH_TOL, ×101 by the guidance scale), where a wrong
-    weight would be ≥ 10 %."""
+    weight would be ≥ 10 %.
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                        default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alone_vs_fixture     6.1e-05  6.1e-05  3.6e-08  6.1e-05  6.7e-05  6.6e-05   5e-04
+    batched_vs_alone[0]  4.9e-05  5.0e-05  5.2e-05  4.5e-05  4.5e-05  4.6e-05   3e-04
+    batched_vs_alone[1]  5.3e-05  5.4e-05  4.8e-05  4.8e-05  4.7e-05  4.6e-05   3e-04
+    batched_vs_alone[2]  5.0e-05  5.2e-05  4.4e-05  4.9e-05  4.7e-05  4.4e-05   3e-04
+    batched_vs_alone[3]  6.0e-05  4.9e-05  4.3e-05  5.1e-05  4.6e-05  5.0e-05   3e-04
+    """
     errors, batched, t, io = _fourdfy_batch()
     assert_within(errors, BATCH_TOL)
     w = 1.0 - io["alphas_cumprod"][t]
@@ -415,7 +464,24 @@ def mvdream_errors(tmp: Path, rescale: float, wrong: str | None = None) -> dict[
 
 @pytest.mark.parametrize("rescale", [0.5, 0.0])
 def test_mvdream_threestudio_x0_reconstruction_gradient(tmp_path, rescale):
-    """MVDream-threestudio's x0-reconstruction step, to fp32 reordering ≤ TOL."""
+    """MVDream-threestudio's x0-reconstruction step, to fp32 reordering ≤ TOL = 5e-4.
+
+    rescale 0.5, then rescale 0 —
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                          default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod_vs_ldm  4.8e-07  4.8e-07  4.8e-07  4.8e-07  4.8e-07  4.8e-07   2e-06
+    camera_input           0.0e+00  0.0e+00  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    loss                   6.0e-08  6.0e-08  1.8e-07  1.8e-07  4.2e-07  4.2e-07   5e-04
+    grad_norm              6.0e-08  6.0e-08  6.0e-08  6.0e-08  1.8e-07  1.8e-07   5e-04
+    dloss_dlatents         2.7e-05  2.7e-05  1.2e-07  1.2e-07  2.9e-05  2.9e-05   5e-04
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                          default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    alphas_cumprod_vs_ldm  4.8e-07  4.8e-07  4.8e-07  4.8e-07  4.8e-07  4.8e-07   2e-06
+    camera_input           0.0e+00  0.0e+00  0.0e+00  0.0e+00  0.0e+00  0.0e+00   1e-06
+    loss                   4.4e-07  4.4e-07  8.8e-08  8.8e-08  6.1e-07  6.1e-07   5e-04
+    grad_norm              1.0e-07  1.0e-07  1.0e-07  1.0e-07  3.1e-07  3.1e-07   5e-04
+    dloss_dlatents         2.7e-05  2.7e-05  8.2e-08  8.2e-08  2.9e-05  2.9e-05   5e-04
+    """
     assert_within(mvdream_errors(tmp_path, rescale), TOL)
 
 
@@ -444,7 +510,13 @@ def math_sdpa_errors(tmp: Path, wrong: str | None = None) -> dict[str, float]:
 
 def test_math_attention_matches_sdpa(tmp_path):
     """The ``math`` kernel is the same attention as SDPA, rounded in ldm's order: both ours,
-    in one process, they differ by rounding only (≤ MATH_SDPA_TOL)."""
+    in one process, they differ by rounding only (≤ MATH_SDPA_TOL = 1e-5).
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                    default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    threestudio-sds  7.5e-07  7.6e-07  7.7e-07  6.9e-07  6.0e-07  6.2e-07   1e-05
+    4dfy-video-sds   1.1e-06  1.1e-06  1.1e-06  9.8e-07  8.9e-07  1.1e-06   1e-05
+    """
     errors = math_sdpa_errors(tmp_path)
     assert all(e > 0 for e in errors.values())  # two kernels, not one
     assert_within(errors, MATH_SDPA_TOL)
@@ -484,7 +556,19 @@ SDS_MEASURES: dict[str, Callable] = {
 @pytest.mark.parametrize("wrong", sorted(SDS_WRONG))
 @pytest.mark.parametrize("measure", sorted(SDS_MEASURES))
 def test_wrong_sds_variant_misses_every_bound(tmp_path, measure, wrong):
-    """MARGIN_TABLE"""
+    """Each wrong variant misses every bound of the gradients, losses and norms by
+    ≥ MARGIN = 100×. Smallest miss over the quantities, measured (2026-12-24, AMD EPYC,
+    AVX-512, 1 thread), in units of TOL:
+
+    ====================  =========  ===================
+    comparison            no w(t)    guidance scale / 2
+    ====================  =========  ===================
+    threestudio-latent    890×       646×
+    threestudio-rgb       764×       804×
+    4dfy-latent           348×       502×
+    4dfy-rgb              4140×      580×
+    ====================  =========  ===================
+    """
     assert_all_missed(SDS_MEASURES[measure](tmp_path, wrong), TOL)
 
 

@@ -144,9 +144,16 @@ def bound(quantity: str, default: float = EPS_TOL) -> float:
 
 
 def test_tiny_checkpoint_output_equals_mvdream(tmp_path):
-    """The tiny UNet's ε against MVDream's own, to fp32 reordering ≤ EPS_TOL with either
+    """The tiny UNet's ε against MVDream's own, to fp32 reordering ≤ EPS_TOL = 5e-5 with either
     attention kernel (MVDream's own 2-thread runs differ from its 1-thread run by 4.2e-6);
-    float64 to ≤ EPS64_TOL. TABLE"""
+    float64 to ≤ EPS64_TOL = 1e-13.
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    eps_sdpa     6.6e-06  6.4e-06  5.9e-06  5.1e-06  8.2e-06  8.2e-06   5e-05
+    eps_math     7.2e-06  6.7e-06  0.0e+00  4.2e-06  8.0e-06  7.5e-06   5e-05
+    eps_float64  1.2e-14  1.2e-14  1.0e-14  1.0e-14  1.0e-14  1.0e-14   1e-13
+    """
     errors = tiny_errors(tmp_path)
     over = {k: v for k, v in errors.items() if not v <= bound(k)}
     assert not over, over
@@ -201,7 +208,14 @@ def test_our_cameras_give_mvdreams_camera_vectors():
     """cameras.json's 8 cameras (MVDream's get_camera, elevation 15 and 30) are our orbit
     cameras at the same elevation, azimuth − 90° and distance: our azimuth 0 (+Z) is
     MVDream's azimuth 90 (+X of its +Y-up world), MVDream's azimuth 0 is our −90.
-    CAMERA_TABLE"""
+    float32 to ≤ 1e-6, float64 to ≤ 1e-12:
+
+    isa_spread.py, 2026-12-24, AMD EPYC (AVX-512); cap/threads (uncapped: the same):
+                          default/1 default/2   avx2/1   avx2/2 avx512/1 avx512/2   bound
+    camera_vector          6.1e-17  6.1e-17  6.1e-17  6.1e-17  6.1e-17  6.1e-17   1e-06
+    cam2world_float64      2.2e-16  2.2e-16  2.2e-16  2.2e-16  2.2e-16  2.2e-16   1e-12
+    camera_vector_float32  1.2e-07  1.2e-07  8.7e-08  8.7e-08  8.7e-08  8.7e-08   1e-06
+    """
     errors = camera_errors()
     over = {k: v for k, v in errors.items() if not v <= bound(k)}
     assert not over, over
