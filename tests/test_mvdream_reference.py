@@ -161,6 +161,8 @@ def test_tiny_checkpoint_output_equals_mvdream(tmp_path):
 
 @pytest.mark.parametrize("wrong", WRONG)
 def test_tiny_checkpoint_wrong_variant_misses_the_bound(tmp_path, wrong):
+    """Either wrong variant misses every ε bound by ≥ MARGIN = 100× (measured, AVX-512, 1
+    thread: cameras +90° 0.158 = 3160× EPS_TOL, attention across objects 0.131 = 2620×)."""
     errors = tiny_errors(tmp_path, wrong)
     short = {k: v for k, v in errors.items() if not v >= MARGIN * bound(k)}
     assert not short, short
@@ -191,6 +193,8 @@ def camera_errors(tmp: Path | None = None, wrong: str | None = None) -> dict[str
     elevation = torch.tensor([c["elevation_deg"] for c in data], dtype=torch.float64)
     azimuth = torch.tensor([c["azimuth_deg"] for c in data], dtype=torch.float64)
     distance = torch.tensor([c["distance"] for c in data], dtype=torch.float64)
+    offset = 90.0 if wrong == "azimuth_plus_90" else 0.0  # the wrong variant: +90° off
+    azimuth = azimuth + offset
     ours = Cameras.orbit(elevation, azimuth - 90.0, distance)
     expected = torch.tensor([c["unet_camera_vector"] for c in data])
     blender = torch.tensor([c["cam2world_blender"] for c in data], dtype=torch.float64)
@@ -219,6 +223,12 @@ def test_our_cameras_give_mvdreams_camera_vectors():
     errors = camera_errors()
     over = {k: v for k, v in errors.items() if not v <= bound(k)}
     assert not over, over
+
+
+def test_cameras_90_degrees_off_miss_every_camera_bound():
+    errors = camera_errors(wrong="azimuth_plus_90")
+    short = {k: v for k, v in errors.items() if not v >= MARGIN * bound(k, 1e-6)}
+    assert not short, short
 
 
 def test_sd_and_mvdream_agree_on_the_front():
