@@ -4,6 +4,12 @@
     PYTHONPATH=src python benchmarks/paper_scale.py --device cuda --steps 3
     PYTHONPATH=src python benchmarks/paper_scale.py --preset paper-lowvram --phases dynamic
     PYTHONPATH=src python benchmarks/paper_scale.py --preset cpu-tiny --steps 2   # seconds
+    PYTHONPATH=src python benchmarks/paper_scale.py --flops --preset paper --json flops.json
+
+``--flops`` runs nothing: it counts (textmesh4d.flops, the meta device) the FLOPs of one step
+of each phase by component, the weights' bytes and the peak activations, the whole run's
+total, and the floor on each GPU (the total at the card's dense fp16/bf16 tensor peak, and at
+40 % of it). Counted components are marked ``counted``, formulas ``analytic``.
 
 Runs K steps of each phase of the preset (default ``paper-rehearsal``: ``paper``'s models,
 resolutions, views, frames and scales with full-size random weights, nothing
@@ -289,6 +295,76 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+# --------------------------------------------------------------------------- --flops
+def flops_report(preset: str, json_path: Path | None) -> int:
+    """Print the per-phase FLOP table of ``preset``, the run's total and the floor per GPU."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from textmesh4d.flops import GPUS, PLAUSIBLE_UTILIZATION, floor_seconds
+    from textmesh4d.flops_phases import phase_counts, phase_dict, run_flops
+
+    cfg = _config(preset, "cpu", [])
+    phases = phase_counts(cfg)
+    total = run_flops(phases)
+    print(f"FLOPs of a `{preset}` run, counted (meta device; priors' weights in fp16)\n")
+    print("| phase | component | TFLOP per step | how |")
+    print("|---|---|---:|---|")
+    for ph in phases:
+        for c in ph.components:
+            print(f"| {ph.phase} | {c.name} | {c.flops / 1e12:.4g} | {c.method.value} |")
+    print("\n| phase | steps | TFLOP per step | PFLOP in the run | weights | peak activations |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for ph in phases:
+        print(
+            f"| {ph.phase} | {ph.steps} | {ph.step_flops / 1e12:.2f} | {ph.total_flops / 1e15:.1f} "
+            f"| {ph.weight_bytes / 2**30:.2f} GiB | {ph.activation_bytes / 2**30:.2f} GiB |"
+        )
+    print(f"\nwhole run: {total / 1e15:.1f} PFLOP ({total:.3g} FLOPs)\n")
+    pct = round(PLAUSIBLE_UTILIZATION * 100)
+    print(f"| GPU | dense fp16/bf16 TFLOP/s | floor at peak | at {pct} % | source |")
+    print("|---|---:|---:|---:|---|")
+    floors = []
+    for gpu in GPUS:
+        full, plausible = (
+            floor_seconds(total, gpu),
+            floor_seconds(total, gpu, PLAUSIBLE_UTILIZATION),
+        )
+        floors.append(
+            {
+                "gpu": gpu.name,
+                "tflops": gpu.tflops,
+                "source": gpu.source,
+                "floor_seconds": full,
+                "floor_seconds_at_40pct": plausible,
+            }
+        )
+        print(
+            f"| {gpu.name} | {gpu.tflops:,.1f} | {_fmt_time(full)} | {_fmt_time(plausible)} | {gpu.source} |"
+        )
+    a5000 = next(g for g in GPUS if g.name == "RTX A5000")
+    needed = total / (PAPER_HOURS * 3600) / (a5000.tflops * 1e12)
+    print(
+        f"\nthe paper's {PAPER_HOURS} h on an RTX A5000 would need {needed:.0%} of its dense "
+        "tensor peak for this count"
+    )
+    if json_path:
+        from textmesh4d.fileio import write_json
+
+        write_json(
+            json_path,
+            {
+                "command": " ".join([Path(sys.executable).name, *sys.argv]),
+                "preset": preset,
+                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                "phases": [phase_dict(ph) for ph in phases],
+                "total_flops": total,
+                "floors": floors,
+                "paper_hours": PAPER_HOURS,
+                "a5000_utilization_for_paper_hours": needed,
+            },
+        )
+    return 0
+
+
 # --------------------------------------------------------------------------- the driver
 def paper_steps() -> dict[str, int]:
     """Steps of each phase in a full ``paper`` run."""
@@ -420,10 +496,17 @@ def main() -> int:
         help="CPU only: address-space limit of each phase process, so that a phase that does "
         "not fit fails with its figures instead of exhausting a shared machine (0: none)",
     )
+    parser.add_argument(
+        "--flops",
+        action="store_true",
+        help="count FLOPs and bytes per phase and the floor per GPU instead of timing",
+    )
     parser.add_argument("--worker", nargs=2, metavar=("PHASE", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.steps < 1:
         parser.error("--steps must be at least 1")
+    if args.flops:
+        return flops_report(args.preset, args.json)
     if args.warmup is None:
         args.warmup = 1 if args.device.startswith("cuda") else 0
     if args.worker:
