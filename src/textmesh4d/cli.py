@@ -357,6 +357,19 @@ def models_check(
     ensure_available(targets)
 
 
+@app.command("doctor")
+def doctor(
+    preset: Annotated[str, typer.Option(help="The preset to check.")] = "paper",
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+) -> None:
+    """Can this machine run PRESET: device, memory, models, FLOPs and time; exit 0 go, 3 no-go."""
+    from textmesh4d.doctor import detect_device, diagnose
+
+    report = diagnose(preset, detect_device(device))
+    typer.echo("\n".join(report.lines))
+    raise typer.Exit(report.exit_code)
+
+
 # --- generate (pipeline) ---
 
 
@@ -391,6 +404,9 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
             from_mesh=mesh,
             overrides=overrides or [],
         )
+        from textmesh4d.doctor import detect_device, estimate_line
+
+        typer.echo(estimate_line(cfg, detect_device(cfg.device)), err=True)
         if out is None:
             slug = _re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
             out = default_run_path(slug)

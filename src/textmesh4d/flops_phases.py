@@ -120,12 +120,22 @@ def _modules(prior, kind: str, dtype_name: str) -> dict:
 
 @lru_cache(maxsize=4)
 def _tiny_modules(kind: str) -> dict:
-    from textmesh4d.guidance.tiny import TinyKind, tiny_components
+    """The tiny UNet and VAE of a cpu-tiny prior, on the meta device (the same layers)."""
+    from textmesh4d.guidance.tiny import CAMERA_DIM, tiny_unet2d, tiny_unet3d, tiny_vae
 
-    parts = tiny_components(TinyKind(kind))
-    for module in (parts.unet, parts.vae):
+    with torch.device("meta"):
+        vae = tiny_vae()
+        if kind == "video":
+            unet = tiny_unet3d()
+        else:
+            unet = tiny_unet2d(CAMERA_DIM if kind == "mvdream" else None)
+    for module in (unet, vae):
         module.eval().requires_grad_(False)
-    return {"unet": parts.unet, "vae": parts.vae}
+    if kind == "mvdream":
+        from textmesh4d.guidance.mvdream import set_multiview_attention
+
+        set_multiview_attention(unet, 4)
+    return {"unet": unet, "vae": vae}
 
 
 @lru_cache(maxsize=16)
