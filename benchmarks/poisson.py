@@ -17,6 +17,7 @@ process (so peak memory is per case) with the given number of threads.
     PYTHONPATH=src python benchmarks/poisson.py --quick   # 10k faces, L = 1 and 16
     PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --json out.json
     PYTHONPATH=src python benchmarks/poisson.py --case 70000:16 --repeats 7 --stat min --clock cpu
+    PYTHONPATH=src python benchmarks/poisson.py --case bunny:16 --rounds 3 --stat min --clock cpu
     PYTHONPATH=src python benchmarks/poisson.py --quick --device cuda   # ours on CUDA tensors
 
 ``--device cuda`` runs our solver on CUDA tensors (cholespy's CUDA solver; the reference
@@ -42,6 +43,51 @@ MESHES = {10_000: (100, 50), 40_000: (200, 100), 70_000: (264, 132), 160_000: (4
 FULL_CASES = [(f, frames) for f in (10_000, 40_000, 160_000) for frames in (1, 16, 64)]
 FULL_CASES.insert(6, (70_000, 16))
 QUICK_CASES = [(10_000, 1), (10_000, 16)]
+SCANS = {"bunny": 2}
+"""Scanned meshes by name: the Stanford bunny of the npm package ``bunny`` (viewer/
+node_modules, 3,674 faces as shipped), split 1 → 4 this many times (58,784 faces): the scan's
+irregular connectivity and vertex order at the size of the speed target."""
+VIEWER = Path(__file__).resolve().parents[1] / "viewer"
+
+
+def _subdivide(vertices, faces):
+    """Each triangle split into 4 at its edge midpoints (shared edges share the midpoint);
+    new vertices follow the old, numbered by edge in order of first use."""
+    import torch
+
+    edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(1).values
+    unique, inverse = torch.unique(edges, dim=0, return_inverse=True)
+    mid = (vertices[unique[:, 0]] + vertices[unique[:, 1]]) / 2
+    m = inverse.view(3, -1) + len(vertices)
+    a, b, c = faces.T
+    new = torch.stack(
+        [
+            torch.stack(t, 1)
+            for t in ((a, m[0], m[2]), (m[0], b, m[1]), (m[2], m[1], c), (m[0], m[1], m[2]))
+        ]
+    )
+    return torch.cat([vertices, mid]), new.transpose(0, 1).reshape(-1, 3)
+
+
+def scanned_mesh(name: str):
+    """(vertices (V,3) float32, faces (F,3) int64) of a scan of :data:`SCANS`."""
+    import torch
+
+    if not (VIEWER / "node_modules" / name).is_dir():
+        raise SystemExit(f"the {name} mesh comes from npm: run `make viewer` (npm ci in viewer/)")
+    dump = subprocess.run(
+        ["node", "-e", f"process.stdout.write(JSON.stringify(require('{name}')))"],
+        cwd=VIEWER,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    data = json.loads(dump)
+    vertices = torch.tensor(data["positions"], dtype=torch.float32)
+    faces = torch.tensor(data["cells"], dtype=torch.int64)
+    for _ in range(SCANS[name]):
+        vertices, faces = _subdivide(vertices, faces)
+    return vertices, faces
 
 
 def _rss_mib() -> float:
@@ -84,7 +130,10 @@ def _worker(
     from textmesh4d.geometry import PoissonSolver, operators, primitives
 
     torch.manual_seed(0)
-    vertices, faces = primitives.torus(*MESHES[target_faces])
+    if target_faces in SCANS:
+        vertices, faces = scanned_mesh(target_faces)
+    else:
+        vertices, faces = primitives.torus(*MESHES[target_faces])
     num_vertices, num_faces = len(vertices), len(faces)
     jac = torch.eye(3) + 0.1 * torch.randn(frames, num_faces, 3, 3)
     grad_out = torch.randn(frames, num_vertices, 3)
@@ -229,15 +278,15 @@ def _run_case(
 
 def _table(rows: list[dict]) -> str:
     head = (
-        "| faces | L | setup s (ours / ref) | forward s (ours / ref) | speed-up | "
+        "| round | faces | L | setup s (ours / ref) | forward s (ours / ref) | speed-up | "
         "fwd+bwd s (ours / ref) | speed-up | peak MiB (ours / ref) |\n"
-        "|---:|---:|---:|---:|---:|---:|---:|---:|"
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
     )
     lines = [head]
     for r in rows:
         o, s = r["batched"], r["reference"]
         lines.append(
-            f"| {o['faces']} | {o['frames']} | {o['setup_s']:.3f} / {s['setup_s']:.3f} | "
+            f"| {r.get('round', 1)} | {o['faces']} | {o['frames']} | {o['setup_s']:.3f} / {s['setup_s']:.3f} | "
             f"{o['forward_s']:.3f} / {s['forward_s']:.3f} | {s['forward_s'] / o['forward_s']:.1f}× | "
             f"{o['forward_backward_s']:.3f} / {s['forward_backward_s']:.3f} | "
             f"{s['forward_backward_s'] / o['forward_backward_s']:.1f}× | "
@@ -271,10 +320,14 @@ def main(argv: list[str] | None = None) -> None:
         "--case",
         action="append",
         metavar="FACES:FRAMES",
-        help=f"run only this case (repeatable); FACES one of {sorted(MESHES)}",
+        help=f"run only this case (repeatable); FACES one of {sorted(MESHES)}, or a scan: "
+        f"{', '.join(SCANS)}",
     )
     parser.add_argument(
         "--device", default="cpu", help="device of our solver (cpu, cuda); the reference is SciPy"
+    )
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="rounds of every case, ours then the reference each"
     )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -308,22 +361,28 @@ def main(argv: list[str] | None = None) -> None:
     cases = QUICK_CASES if args.quick else FULL_CASES
     if args.case:
         try:
-            cases = [tuple(int(n) for n in c.split(":")) for c in args.case]
+            cases = [
+                (m if m in SCANS else int(m), int(n)) for m, n in (c.split(":") for c in args.case)
+            ]
         except ValueError:
-            parser.error("--case takes FACES:FRAMES, e.g. 70000:16")
-        if any(len(c) != 2 or c[0] not in MESHES or c[1] < 1 for c in cases):
-            parser.error(f"--case FACES:FRAMES with FACES one of {sorted(MESHES)}, FRAMES ≥ 1")
+            parser.error("--case takes FACES:FRAMES, e.g. 70000:16 or bunny:16")
+        if any(c[0] not in MESHES and c[0] not in SCANS or c[1] < 1 for c in cases):
+            parser.error(
+                f"--case FACES:FRAMES with FACES one of {sorted(MESHES)} or {sorted(SCANS)}, FRAMES ≥ 1"
+            )
     repeats = 1 if args.quick else args.repeats
     rows = []
-    for faces, frames in tqdm(cases, desc="poisson benchmark", unit="case"):
-        rows.append(
-            {
-                m: _run_case(
-                    m, faces, frames, repeats, args.threads, args.stat, args.clock, args.device
-                )
-                for m in ("batched", "reference")
-            }
-        )
+    # rounds alternate ours and the reference, so that a shared machine's load hits both alike
+    runs = [(r, c) for r in range(args.rounds) for c in cases]
+    for round_, (faces, frames) in tqdm(runs, desc="poisson benchmark", unit="case"):
+        row = {
+            m: _run_case(
+                m, faces, frames, repeats, args.threads, args.stat, args.clock, args.device
+            )
+            for m in ("batched", "reference")
+        }
+        row["round"] = round_ + 1
+        rows.append(row)
     for r in rows:
         a, b = r["batched"]["checksum"], r["reference"]["checksum"]
         r["checksum_rel_diff"] = abs(a - b) / max(abs(a), 1e-30)
@@ -346,6 +405,8 @@ def main(argv: list[str] | None = None) -> None:
                 "threads": args.threads,
                 "stat": args.stat,
                 "clock": args.clock,
+                "rounds": args.rounds,
+                "command": " ".join([Path(sys.executable).name, *sys.argv]),
                 "cases": rows,
             },
         )

@@ -212,6 +212,9 @@ def test_backends_agree():
 
 def test_auto_falls_back_to_scipy_without_cholespy(monkeypatch):
     v, f = prim.icosphere(1)
+    # on the CPU with the compiled kernels auto is SuperLU's factor with compiled solves
+    assert PoissonSolver(v, f).backend == "scipy"
+    monkeypatch.setitem(sys.modules, "textmesh4d.geometry.poisson_kernels", None)
     assert PoissonSolver(v, f).backend == "cholespy"
     monkeypatch.setitem(sys.modules, "cholespy", None)  # makes `import cholespy` fail
     solver = PoissonSolver(v, f)

@@ -30,8 +30,11 @@ Conventions
   the rest mesh's device; :meth:`~PoissonSolver.solve` returns the Jacobians' dtype.
 
 Backends: ``cholespy`` (sparse Cholesky, CPU and CUDA tensors) and ``scipy`` (SuperLU in
-symmetric mode, on the CPU; CUDA inputs are copied to the CPU and back). ``auto`` uses
-cholespy when it is installed and falls back to scipy, with a warning, if it fails. The
+symmetric mode, on the CPU; CUDA inputs are copied to the CPU and back). ``auto`` is
+``scipy`` on the CPU when the compiled kernels import — SuperLU's factor, its triangles
+solved by a compiled kernel for all columns at once, faster than cholespy's CPU solve —
+and otherwise cholespy when it is installed, falling back to scipy, with a warning, if it
+fails. The
 fixed products GᵀM J and MG y run, for float32/float64 CPU tensors when numba imports, in
 the compiled kernels of :mod:`textmesh4d.geometry.poisson_kernels`: one pass per field batch
 straight between the callers' tensors and the solve's (V, 3N) float64 columns, together with
@@ -102,9 +105,13 @@ class _CholespyFactor:
 
 
 class _ScipyFactor:
-    """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots, AᵀA+A ordering)."""
+    """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots, AᵀA+A ordering).
 
-    def __init__(self, n: int, rows: Tensor, cols: Tensor, values: Tensor) -> None:
+    With ``kernels`` (the compiled CPU kernels) the solves run in
+    :func:`~textmesh4d.geometry.poisson_kernels.lu_solve` on the factor's triangles, all
+    columns at once; otherwise in SuperLU's own solve."""
+
+    def __init__(self, n: int, rows: Tensor, cols: Tensor, values: Tensor, kernels=None) -> None:
         matrix = scipy.sparse.csc_matrix(
             (values.cpu().numpy(), (rows.cpu().numpy(), cols.cpu().numpy())), shape=(n, n)
         )
@@ -114,15 +121,38 @@ class _ScipyFactor:
             diag_pivot_thresh=0.0,
             options={"SymmetricMode": True},
         )
+        self._kernels = kernels
+        if kernels is not None:
+            lower = scipy.sparse.tril(self._lu.L, -1, format="csr")
+            upper = self._lu.U.tocsr()
+            strict = scipy.sparse.triu(upper, 1, format="csr")
+            self._triangles = (
+                lower.indptr.astype(np.int64), lower.indices.astype(np.int64), lower.data,
+                strict.indptr.astype(np.int64), strict.indices.astype(np.int64), strict.data,
+                1.0 / upper.diagonal(),
+                self._lu.perm_r.astype(np.int64), self._lu.perm_c.astype(np.int64),
+            )  # fmt: skip
+            self._work: np.ndarray | None = None
 
     def solve(self, b: Tensor) -> Tensor:
         """x (n,K) with A x = b for b (n,K) float64 on any device."""
-        x = self._lu.solve(np.ascontiguousarray(b.cpu().numpy()))
-        return torch.from_numpy(np.ascontiguousarray(x)).to(b.device)
+        b_np = np.ascontiguousarray(b.cpu().numpy())
+        x = np.empty_like(b_np)
+        if self._kernels is None:
+            x[...] = self._lu.solve(b_np)
+        else:  # its own scratch: this path runs outside the solver's lock
+            self._kernels.lu_solve(*self._triangles, b_np, np.empty_like(b_np), x)
+        return torch.from_numpy(x).to(b.device)
 
     def solve_into(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """A⁻¹ b for float64 NumPy arrays b, x (n,K), written to and returned as x."""
-        x[...] = self._lu.solve(b)
+        """A⁻¹ b for C-contiguous float64 NumPy arrays b, x (n,K), written to and returned as x
+        (under the solver's lock: the scratch is shared)."""
+        if self._kernels is None:
+            x[...] = self._lu.solve(b)
+            return x
+        if self._work is None or self._work.shape != b.shape:
+            self._work = np.empty_like(b)
+        self._kernels.lu_solve(*self._triangles, b, self._work, x)
         return x
 
 
@@ -296,7 +326,8 @@ class PoissonSolver:
         matrix = torch.sparse_coo_tensor(
             torch.stack([rows, cols]), values, (num_vertices, num_vertices), check_invariants=False
         ).coalesce()
-        self._factor, self.backend = _factorize(matrix, backend)
+        self._kernels = _cpu_kernels() if self.device.type == "cpu" else None
+        self._factor, self.backend = _factorize(matrix, backend, self._kernels)
 
         # D = GᵀM as a (3V, 9F) matrix between the memory orders of vertices (v, c) and of
         # Jacobians (f, c, k), and its transpose MG; both stored so neither pass transposes.
@@ -316,7 +347,6 @@ class PoissonSolver:
 
         # CPU tensors with numba: compiled kernels for the fixed products and the centring,
         # between the callers' tensors and two reused float64 buffers.
-        self._kernels = _cpu_kernels() if self.device.type == "cpu" else None
         self._lock = threading.Lock()
         self._buffers: tuple[np.ndarray, np.ndarray] | None = None
         if self._kernels is not None:
@@ -459,11 +489,17 @@ def _validated(vertices, faces) -> tuple[Tensor, Tensor]:
     return vertices, faces
 
 
-def _factorize(matrix: Tensor, backend: Backend):
-    """Factor the SPD ``matrix`` (coalesced COO) with the requested backend → (factor, name)."""
+def _factorize(matrix: Tensor, backend: Backend, kernels=None):
+    """Factor the SPD ``matrix`` (coalesced COO) with the requested backend → (factor, name).
+
+    ``auto`` on the CPU with the compiled ``kernels`` is SuperLU's factor solved by them
+    (faster than cholespy's CPU solve, whose wheels carry the reference BLAS); elsewhere
+    cholespy when it imports."""
     n = matrix.shape[0]
     rows, cols = matrix.indices()
     values = matrix.values()
+    if backend == "auto" and kernels is not None:
+        return _ScipyFactor(n, rows, cols, values, kernels), "scipy"
     if backend in ("auto", "cholespy"):
         try:
             import cholespy  # noqa: F401
@@ -481,4 +517,4 @@ def _factorize(matrix: Tensor, backend: Backend):
                         f"cholespy could not factor the Poisson system: {err}"
                     ) from None
                 warnings.warn(f"cholespy failed ({err}); using the scipy backend", stacklevel=3)
-    return _ScipyFactor(n, rows, cols, values), "scipy"
+    return _ScipyFactor(n, rows, cols, values, kernels), "scipy"

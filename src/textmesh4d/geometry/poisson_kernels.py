@@ -13,6 +13,10 @@ each, with no sparse matrix, transposes or dtype round trips:
   centring into (V, 3N) float64, pinned rows zeroed.
 - :func:`weighted_gradient` — ``M G Y`` for the backward's solution Y (V, 3N), written as the
   Jacobians' gradient (N, F, 3, 3) in its dtype.
+- :func:`lu_solve` — X = A⁻¹ B for the (V, 3N) columns from SuperLU's factor of A, both
+  triangles row by row on the row-major columns: each factor entry is one contiguous
+  3N-wide multiply-add (SIMD across the columns), where a column-major solve (SciPy, or
+  cholespy's reference BLAS) walks the factor once per column or gathers rows.
 
 Per face f, ``W[f, i, k] = |f| · ∂φ_i/∂x_k`` is the area-weighted gradient of the hat
 function of its corner i, so ``(Gᵀ M J)[v, c] = Σ_{f, i: F[f,i] = v} Σ_k J[f, c, k] W[f, i, k]``
@@ -103,3 +107,37 @@ def weighted_gradient(y, faces, weighted, out):
                 y0, y1, y2 = y[v0, col], y[v1, col], y[v2, col]
                 for k in range(3):
                     out[n, f, c, k] = y0 * w[0, k] + y1 * w[1, k] + y2 * w[2, k]
+
+
+@njit(cache=True)
+def lu_solve(l_ptr, l_idx, l_val, u_ptr, u_idx, u_val, u_inv, perm_r, perm_c, b, work, x):
+    """``x`` (V, K) ← A⁻¹ b for b (V, K) float64, with ``Pr A Pc = L U`` (SuperLU).
+
+    L: strictly lower part in CSR (``l_ptr``, ``l_idx``, ``l_val``; unit diagonal), U:
+    strictly upper part in CSR and ``u_inv`` (V,) the inverse of its diagonal; ``perm_r``,
+    ``perm_c`` SuperLU's permutations; ``work`` (V, K) scratch. ``x`` may not be ``b``."""
+    n, k = b.shape
+    acc = np.empty(k)  # its own memory: the column loop vectorizes (no aliasing with work)
+    for i in range(n):
+        work[perm_r[i], :] = b[i, :]
+    for i in range(n):
+        for c in range(k):
+            acc[c] = work[i, c]
+        for p in range(l_ptr[i], l_ptr[i + 1]):
+            j, a = l_idx[p], l_val[p]
+            for c in range(k):
+                acc[c] -= a * work[j, c]
+        for c in range(k):
+            work[i, c] = acc[c]
+    for i in range(n - 1, -1, -1):
+        for c in range(k):
+            acc[c] = work[i, c]
+        for p in range(u_ptr[i], u_ptr[i + 1]):
+            j, a = u_idx[p], u_val[p]
+            for c in range(k):
+                acc[c] -= a * work[j, c]
+        inv = u_inv[i]
+        for c in range(k):
+            work[i, c] = acc[c] * inv
+    for i in range(n):
+        x[i, :] = work[perm_c[i], :]
