@@ -340,6 +340,7 @@ def flops_report(preset: str, json_path: Path | None) -> int:
         print(
             f"| {gpu.name} | {gpu.tflops:,.1f} | {_fmt_time(full)} | {_fmt_time(plausible)} | {gpu.source} |"
         )
+    levers = _lever_rows(cfg, total)
     a5000 = next(g for g in GPUS if g.name == "RTX A5000")
     needed = total / (PAPER_HOURS * 3600) / (a5000.tflops * 1e12)
     print(
@@ -360,9 +361,54 @@ def flops_report(preset: str, json_path: Path | None) -> int:
                 "floors": floors,
                 "paper_hours": PAPER_HOURS,
                 "a5000_utilization_for_paper_hours": needed,
+                "levers": levers,
             },
         )
     return 0
+
+
+def _lever_rows(cfg, base_total: float) -> list[dict]:
+    """The run's FLOPs with each lever of the priors, printed as a table; the rows."""
+    import copy
+
+    from textmesh4d.flops import GPUS
+    from textmesh4d.flops_phases import phase_counts, run_flops
+
+    def variant(fn):
+        c = copy.deepcopy(cfg)
+        fn(c)
+        return c
+
+    def frames4(c):
+        c.priors.video.vae.frames_with_grad = 4
+
+    def views2(c):
+        c.priors.sds.views_per_step = 2
+
+    def both(c):
+        frames4(c)
+        views2(c)
+
+    cases = [
+        ("as configured: every encode with gradient checkpointed", cfg, False, "same"),
+        ("`checkpoint_auto` where the activations fit (an 80 GB card)", cfg, True, "same"),
+        ("... and 4 of 24 video frames with gradient", variant(frames4), True, "changes"),
+        ("... and SD on 2 of 4 views a step", variant(views2), True, "changes"),
+        ("... both", variant(both), True, "changes"),
+    ]
+    h100 = next(g for g in GPUS if g.name.startswith("H100"))
+    print("\n| lever | result | PFLOP in the run | × as configured | H100 floor |")
+    print("|---|---|---:|---:|---:|")
+    rows = []
+    for name, c, fit, effect in cases:
+        total = run_flops(phase_counts(c, activations_fit=fit))
+        floor = total / (h100.tflops * 1e12)
+        print(
+            f"| {name} | {effect} | {total / 1e15:.1f} | {total / base_total:.2f} | {_fmt_time(floor)} |"
+        )
+        rows.append({"lever": name, "result": effect, "total_flops": total})
+    print("(bf16 instead of fp16, SDPA, torch.compile: the same FLOPs, a higher utilization)")
+    return rows
 
 
 # --------------------------------------------------------------------------- the driver

@@ -153,14 +153,20 @@ def _latent(vae, side_h: int, side_w: int) -> tuple[int, int, int]:
     return int(vae.config.latent_channels), side_h // factor, side_w // factor
 
 
-def _image_prior(name, prior, kind, dtype_name, images: int, side: int, camera_dim=None):
+def _recomputes(vae, activations_fit: bool) -> bool:
+    """Whether the encode recomputes (checkpoint, unless ``checkpoint_auto`` finds room)."""
+    return vae.checkpoint and not (vae.checkpoint_auto and activations_fit)
+
+
+def _image_prior(name, prior, kind, dtype_name, images: int, side: int, camera_dim=None, fit=False):
     """Components, weight bytes, peak activation bytes of an image prior on ``images`` views."""
+    images = min(images, getattr(prior, "views_per_step", None) or images)
     m = _modules(prior, kind, dtype_name)
     c, h, w = _latent(m["vae"], side, side)
     unet_flops, unet_peak = _unet(m["unet"], (2 * images, c, h, w), camera_dim)
     enc = _encode(m["vae"], side, side)
     vae = prior.vae
-    comps = encode_components(name, enc, images, vae.checkpoint, vae.frames_with_grad)
+    comps = encode_components(name, enc, images, _recomputes(vae, fit), vae.frames_with_grad)
     comps.append(ComponentCount(f"{name} UNet, batch {2 * images}, {h}×{w}", unet_flops))
     weights = parameter_bytes(m["unet"]) + parameter_bytes(m["vae"])
     return comps, weights, max(unet_peak, enc.activation_bytes)
@@ -189,9 +195,13 @@ def _poisson(frames: int, faces: int) -> ComponentCount:
     )
 
 
-def phase_counts(cfg, dtype_name: str = "float16") -> list[PhaseCount]:
+def phase_counts(
+    cfg, dtype_name: str = "float16", activations_fit: bool = False
+) -> list[PhaseCount]:
     """One :class:`PhaseCount` per phase of ``cfg`` (a PipelineConfig), priors at
-    ``dtype_name`` (the weights' bytes; the FLOPs do not depend on it)."""
+    ``dtype_name`` (the weights' bytes; the FLOPs do not depend on it). ``activations_fit``:
+    the device holds the encoders' activations, so ``checkpoint_auto`` encodes recompute
+    nothing (a large card); otherwise they are counted as checkpointed."""
     from textmesh4d.guidance.tiny import CAMERA_DIM
 
     s, d, p = cfg.static, cfg.dynamic, cfg.priors
@@ -201,10 +211,12 @@ def phase_counts(cfg, dtype_name: str = "float16") -> list[PhaseCount]:
     fwd, bwd, hashgrid = neus_flops_per_sample(s.neus)
     camera_dim = CAMERA_DIM if mv.loading.weights.value == "tiny-random" else 16
     mv_comps, mv_w, mv_a = _image_prior(
-        "MVDream", mv, "mvdream", dtype_name, mv.n_views, mv.resolution, camera_dim
+        "MVDream", mv, "mvdream", dtype_name, mv.n_views, mv.resolution, camera_dim, activations_fit
     )
     sd_side = two_d.resolution or (16 if two_d.loading.weights.value == "tiny-random" else 512)
-    sd_comps, sd_w, sd_a = _image_prior("SD", two_d, "sd", dtype_name, views, sd_side)
+    sd_comps, sd_w, sd_a = _image_prior(
+        "SD", two_d, "sd", dtype_name, views, sd_side, fit=activations_fit
+    )
     static_weights = mv_w + sd_w
     cams = mv.cameras
     low_steps = min(s.optim.steps, cams.low_resolution_steps)
@@ -255,11 +267,11 @@ def phase_counts(cfg, dtype_name: str = "float16") -> list[PhaseCount]:
             max(mv_a, sd_a),
         )
     )
-    phases.append(_dynamic_phase(d, p.video, faces, dtype_name))
+    phases.append(_dynamic_phase(d, p.video, faces, dtype_name, activations_fit))
     return phases
 
 
-def _dynamic_phase(d, video, faces: int, dtype_name: str) -> PhaseCount:
+def _dynamic_phase(d, video, faces: int, dtype_name: str, fit: bool) -> PhaseCount:
     m = _modules(video, "video", dtype_name)
     frames, b = d.num_frames, d.views_per_step
     c, h, w = _latent(m["vae"], video.height, video.width)
@@ -275,7 +287,7 @@ def _dynamic_phase(d, video, faces: int, dtype_name: str) -> PhaseCount:
             Method.ANALYTIC,
             "G-SR, ARAP, smoothness, dof: elementwise and 3×3 per face",
         ),
-        *encode_components("video", enc, b * frames, vae.checkpoint, vae.frames_with_grad),
+        *encode_components("video", enc, b * frames, _recomputes(vae, fit), vae.frames_with_grad),
         ComponentCount(f"UNet3D, batch {2 * b}, {frames}×{h}×{w}", unet_flops),
     ]
     weights = parameter_bytes(m["unet"]) + parameter_bytes(m["vae"])

@@ -98,7 +98,8 @@ def paper_preset() -> PriorsPreset:
     """The method's models and settings (needs a GPU and the published weights).
 
     Every prior encodes its renders one image per VAE call with activation checkpointing
-    (the same values and gradients as one batched call, one extra encoder forward): with
+    where the device's free memory cannot hold the activations (``checkpoint_auto``; the
+    same values and gradients as one batched call, one extra encoder forward): with
     gradient through the encoder, one 512² image keeps about 3 GiB of fp32 activations
     and one 320×576 video frame about 2 GiB, so the 4 SD views or 2 × 12 video frames of a
     step would otherwise need 12 or 50 GiB.
@@ -107,6 +108,7 @@ def paper_preset() -> PriorsPreset:
     for prior in (preset.mvdream, preset.sds, preset.vsd, preset.video):
         prior.vae.chunk_size = 1
         prior.vae.checkpoint = True
+        prior.vae.checkpoint_auto = True  # keep the activations where the memory holds them
     return preset
 
 

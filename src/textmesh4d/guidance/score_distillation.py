@@ -176,6 +176,10 @@ class VaeEncodeConfig:
     checkpoint: bool = False
     """Recompute each chunk's encoder activations in the backward pass instead of storing
     them (activation checkpointing): lower memory for one extra encoder forward."""
+    checkpoint_auto: bool = False
+    """With ``checkpoint``: recompute only when the device's free memory cannot hold the
+    activations of every image with gradient (guidance/vae_memory.py); otherwise keep them
+    and save the extra forwards. The same values and gradients either way."""
     sample_posterior: bool = True
     """Sample the encoder's latent distribution (as SDS implementations do); False: its mean."""
 
@@ -362,6 +366,11 @@ def encode_images(
         with_grad[:] = False
         with_grad[torch.randperm(n, generator=generator)[: config.frames_with_grad]] = True
     chunk = config.chunk_size or n
+    recompute = config.checkpoint
+    if recompute and config.checkpoint_auto and images.requires_grad:
+        from textmesh4d.guidance.vae_memory import keep_activations
+
+        recompute = not keep_activations(vae, images, int(with_grad.sum()))
 
     def moments(x: Tensor) -> tuple[Tensor, Tensor]:
         dist = vae.encode(x).latent_dist
@@ -375,12 +384,7 @@ def encode_images(
         for start in range(0, index.numel(), chunk):
             ids = index[start : start + chunk]
             x = (images[ids.to(images.device)] * 2.0 - 1.0).to(dtype)
-            if (
-                differentiable
-                and torch.is_grad_enabled()
-                and images.requires_grad
-                and config.checkpoint
-            ):
+            if differentiable and torch.is_grad_enabled() and images.requires_grad and recompute:
                 mean, std = activation_checkpoint(moments, x, use_reentrant=False)
             elif differentiable:
                 mean, std = moments(x)

@@ -53,6 +53,10 @@ class SDSConfig:
     """Negative prompt and view-dependent suffixes."""
     vae: VaeEncodeConfig = param(default_factory=VaeEncodeConfig)
     """Chunking and memory options of the VAE encoding."""
+    views_per_step: int | None = param(None, ge=1)
+    """CHANGES THE RESULT (opt-in): score only this many randomly drawn frames of each
+    call; the others get weight 0 and no work (no encode, no UNet call, no gradient from
+    this prior). None: every frame."""
     seed: int | None = 0
     """Seed of the guidance's timestep and noise draws; None: torch's global RNG."""
 
@@ -106,6 +110,13 @@ class StableDiffusionSDS(LatentScoreDistillation):
         check_frames(inputs.frames, "Stable Diffusion SDS")
         self.ensure_device(inputs.frames.device)
         frames, elevation, azimuth = flatten_frames(inputs)
+        keep = self.config.views_per_step
+        if keep is not None and keep < frames.shape[0]:
+            chosen = torch.randperm(frames.shape[0], generator=self.generator)[:keep].sort().values
+            frames = frames[chosen.to(frames.device)]
+            if elevation is not None:
+                at = chosen.to(elevation.device)
+                elevation, azimuth = elevation[at], azimuth[at]
         images = resize_images(frames.permute(0, 3, 1, 2), (self.resolution, self.resolution))
         latents = self.encode(images)
         text, uncond = self.prompts.select(elevation, azimuth, latents.shape[0])
