@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU check: one script, at most 8 minutes, that sets up Python, runs the `gpu` tests,
-# paper_scale.py --device cuda --steps 3 and the renderer and Poisson benchmarks on CUDA,
-# and writes their logs, JUnit XML and JSON under OUTDIR.
+# paper_scale.py --device cuda --steps 3 and its measured utilization (counted FLOPs ÷ step
+# time ÷ the card's peak, per phase), the renderer and Poisson benchmarks on CUDA, and
+# writes their logs, JUnit XML and JSON under OUTDIR.
 #
 #   benchmarks/gpu_check.sh OUTDIR                 # on the GPU machine, from the repository root
 #   benchmarks/gpu_check.sh --dry-run OUTDIR       # print the steps and their time boxes only
@@ -21,7 +22,7 @@
 # (124: its time box ran out) and OUTDIR/gpu_check.log the timeline.
 set -u -o pipefail
 
-usage() { sed -n '2,10p' "$0" >&2; exit 2; }
+usage() { sed -n '2,11p' "$0" >&2; exit 2; }
 DRY=0
 WHEEL_PACKAGES=(
   "cholespy==2.2.0" "diffusers==0.43.0" "PyMCubes==0.1.6" "fast_simplification==0.2.0"
@@ -143,8 +144,11 @@ else
 fi
 step gpu_tests 120 "$PY" -m pytest -q -m gpu -p no:cacheprovider --junitxml="$OUT/gpu_tests.xml" \
   tests/test_gpu.py tests/test_render_renderer.py tests/test_geometry_poisson.py
-step paper_scale 240 "$PY" benchmarks/paper_scale.py --device "$DEVICE" --preset "$PRESET" \
+step paper_scale 220 "$PY" benchmarks/paper_scale.py --device "$DEVICE" --preset "$PRESET" \
   --steps "$STEPS" --json "$OUT/paper_scale.json"
+# counted FLOPs ÷ the measured step times ÷ the card's dense peak, per phase
+step utilization 30 "$PY" benchmarks/paper_scale.py --utilization "$OUT/paper_scale.json" \
+  --json "$OUT/utilization.json"
 step render 50 "$PY" benchmarks/render.py --device "$DEVICE" "${QUICK_RENDER[@]}" --no-deodr \
   --clock wall --json "$OUT/render.json"
 step poisson 40 "$PY" benchmarks/poisson.py --quick --device "$DEVICE" --force \

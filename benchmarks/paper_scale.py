@@ -5,6 +5,7 @@
     PYTHONPATH=src python benchmarks/paper_scale.py --preset paper-lowvram --phases dynamic
     PYTHONPATH=src python benchmarks/paper_scale.py --preset cpu-tiny --steps 2   # seconds
     PYTHONPATH=src python benchmarks/paper_scale.py --flops --preset paper --json flops.json
+    PYTHONPATH=src python benchmarks/paper_scale.py --utilization timings.json   # after a timing run
 
 ``--flops`` runs nothing: it counts (textmesh4d.flops, the meta device) the FLOPs of one step
 of each phase by component, the weights' bytes and the peak activations, the whole run's
@@ -411,6 +412,55 @@ def _lever_rows(cfg, base_total: float) -> list[dict]:
     return rows
 
 
+# --------------------------------------------------------------------------- --utilization
+MEASURED_TO_COUNTED = {"neus": "neus-low", "refine": "refine", "dynamic": "dynamic"}
+"""The counted phase a measured row stands for (a measured neus step is step 0: low resolution)."""
+
+
+def utilization_report(measured: Path, json_path: Path | None) -> int:
+    """Counted FLOPs ÷ measured step time ÷ the card's peak, per phase of a --json of timings."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from textmesh4d.doctor import detect_device
+    from textmesh4d.flops import gpu_peak
+    from textmesh4d.flops_phases import phase_counts
+
+    data = json.loads(measured.read_text())
+    cfg = _config(data["preset"], "cpu", data.get("overrides", []))
+    # useful work: encodes counted without the checkpoint's recomputation
+    counts = {p.phase: p for p in phase_counts(cfg, activations_fit=True)}
+    print("| phase | device | step | counted TFLOP | achieved TFLOP/s | peak | utilization |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    rows = []
+    for r in data["rows"]:
+        if "error" in r or r["phase"] not in MEASURED_TO_COUNTED:
+            print(f"| {r['phase']} | {r.get('device', '')} | failed | | | | |")
+            continue
+        gpu = gpu_peak(r["device"])
+        peak = gpu.tflops if gpu else detect_device("cpu").tflops  # CPU rows: the estimate
+        flops = counts[MEASURED_TO_COUNTED[r["phase"]]].step_flops
+        achieved = flops / r["step_seconds"] / 1e12
+        rows.append(
+            {
+                "phase": r["phase"],
+                "device": r["device"],
+                "step_seconds": r["step_seconds"],
+                "counted_flops": flops,
+                "achieved_tflops": achieved,
+                "peak_tflops": peak,
+                "utilization": achieved / peak,
+            }
+        )
+        print(
+            f"| {r['phase']} | {r['device']} | {_fmt_time(r['step_seconds'])} | {flops / 1e12:.3g} "
+            f"| {achieved:.3g} | {peak:.4g}{'' if gpu else ' (CPU estimate)'} | {achieved / peak:.1%} |"
+        )
+    if json_path:
+        from textmesh4d.fileio import write_json
+
+        write_json(json_path, {"measured": str(measured), "preset": data["preset"], "rows": rows})
+    return 0 if rows else 1
+
+
 # --------------------------------------------------------------------------- the driver
 def paper_steps() -> dict[str, int]:
     """Steps of each phase in a full ``paper`` run."""
@@ -547,12 +597,20 @@ def main() -> int:
         action="store_true",
         help="count FLOPs and bytes per phase and the floor per GPU instead of timing",
     )
+    parser.add_argument(
+        "--utilization",
+        type=Path,
+        metavar="TIMINGS_JSON",
+        help="counted FLOPs ÷ the step times of this --json ÷ the card's peak, per phase",
+    )
     parser.add_argument("--worker", nargs=2, metavar=("PHASE", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.steps < 1:
         parser.error("--steps must be at least 1")
     if args.flops:
         return flops_report(args.preset, args.json)
+    if args.utilization:
+        return utilization_report(args.utilization, args.json)
     if args.warmup is None:
         args.warmup = 1 if args.device.startswith("cuda") else 0
     if args.worker:

@@ -152,6 +152,24 @@ def test_live_bytes_counts_what_is_alive_at_once():
     assert memory.live == 0
 
 
+@pytest.mark.parametrize(
+    "name, card",
+    [
+        ("NVIDIA H100 80GB HBM3", "H100 SXM"),
+        ("NVIDIA A100-SXM4-80GB", "A100 SXM 80GB"),
+        ("NVIDIA GeForce RTX 4090", "RTX 4090"),
+        ("NVIDIA RTX A5000", "RTX A5000"),
+        ("NVIDIA H200", "H200 SXM"),
+        ("Tesla T4", None),
+    ],
+)
+def test_cards_are_found_by_their_cuda_name(name, card):
+    from textmesh4d.flops import gpu_peak
+
+    found = gpu_peak(name)
+    assert (found.name if found else None) == card
+
+
 def test_floor_is_flops_over_peak():
     h100 = next(g for g in GPUS if g.name.startswith("H100"))
     assert floor_seconds(989.4e12 * 60, h100) == pytest.approx(60.0)

@@ -124,17 +124,14 @@ def detect_device(name: str = "auto") -> DeviceInfo:
     """The device a run with ``device=name`` would use, its memory and its peak."""
     import torch
 
-    from textmesh4d.flops import GPUS
+    from textmesh4d.flops import gpu_peak
 
     want_cuda = name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())
     if want_cuda and torch.cuda.is_available():
         index = torch.device(name if name != "auto" else "cuda").index or 0
         free, total = torch.cuda.mem_get_info(index)
         label = torch.cuda.get_device_name(index)
-        key = label.upper().replace("NVIDIA", "").replace("GEFORCE", "").split()
-        match = next(
-            (g for g in GPUS if all(part.upper() in key for part in g.name.split()[:2])), None
-        )
+        match = gpu_peak(label)
         if match is None:
             return DeviceInfo(label, "cuda", total, free, 0.0, "unknown card: no peak on file")
         return DeviceInfo(label, "cuda", total, free, match.tflops, match.source)

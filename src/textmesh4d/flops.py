@@ -43,26 +43,48 @@ class GpuPeak:
     """Device memory in GiB (the spec sheet's GB, as GiB the driver reports about the same)."""
     source: str
     """Where the figures come from."""
+    key: str = ""
+    """The word of ``torch.cuda.get_device_name`` that names the card (A5000, 4090, ...)."""
 
 
 GPUS: tuple[GpuPeak, ...] = (
     # 222.2 TFLOPS "Tensor Performance" is with sparsity; GA102 pro cards run fp16 with fp32
     # accumulate at full rate: 64 SMs × 1.695 GHz × 1024 FLOP/clk = 111.1 dense
-    GpuPeak("RTX A5000", 111.1, 24, "NVIDIA RTX A5000 datasheet (222.2 TFLOPS sparse tensor)"),
+    GpuPeak(
+        "RTX A5000", 111.1, 24, "NVIDIA RTX A5000 datasheet (222.2 TFLOPS sparse tensor)", "A5000"
+    ),
     # GeForce Ada: fp16/bf16 with fp32 accumulate is half the fp16-accumulate rate
     GpuPeak(
         "RTX 4090",
         165.2,
         24,
         "NVIDIA Ada GPU Architecture whitepaper, appendix A (FP32 accumulate)",
+        "4090",
     ),
-    GpuPeak("A100 SXM 80GB", 312.0, 80, "NVIDIA A100 Tensor Core GPU datasheet (BF16/FP16)"),
-    GpuPeak("H100 SXM", 989.4, 80, "NVIDIA H100 Tensor Core GPU datasheet (1,979 TFLOPS sparse)"),
-    GpuPeak("H200 SXM", 989.4, 141, "NVIDIA H200 Tensor Core GPU datasheet (1,979 TFLOPS sparse)"),
+    GpuPeak(
+        "A100 SXM 80GB", 312.0, 80, "NVIDIA A100 Tensor Core GPU datasheet (BF16/FP16)", "A100"
+    ),
+    # (the PCIe H100 is 756 dense: a PCIe card's utilization reads low by that ratio)
+    GpuPeak(
+        "H100 SXM", 989.4, 80, "NVIDIA H100 Tensor Core GPU datasheet (1,979 TFLOPS sparse)", "H100"
+    ),
+    GpuPeak(
+        "H200 SXM",
+        989.4,
+        141,
+        "NVIDIA H200 Tensor Core GPU datasheet (1,979 TFLOPS sparse)",
+        "H200",
+    ),
 )
 """The cards the floor is given for."""
 PLAUSIBLE_UTILIZATION = 0.40
 """A utilization well-tuned diffusion training reaches on these cards; the second floor."""
+
+
+def gpu_peak(device_name: str) -> GpuPeak | None:
+    """The entry of :data:`GPUS` that ``device_name`` (torch.cuda.get_device_name) names."""
+    words = device_name.upper().replace("-", " ").split()
+    return next((gpu for gpu in GPUS if gpu.key in words), None)
 
 
 def floor_seconds(flops: float, gpu: GpuPeak, utilization: float = 1.0) -> float:
