@@ -73,3 +73,29 @@ def test_views_per_step_scores_a_subset_and_skips_the_rest():
     skipped = [i for i in range(VIEWS) if grad[i].abs().max() == 0]
     assert len(skipped) == 1  # one view: weight 0, no gradient
     assert calls == 1 and batches == [4]  # 2 views encoded, UNet on 2 views × guidance
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_bf16_sdpa_on_cuda_is_the_fp32_math_result_to_bf16_tolerance():
+    """The UNet in bf16 with SDPA (flash / memory-efficient kernels) against fp32 with the
+    math kernel: the same loss and gradients to bf16's precision (not bitwise)."""
+    from textmesh4d.guidance.score_distillation import AttentionBackend
+
+    results = []
+    for precision, attention in ((Precision.FP32, AttentionBackend.MATH),
+                                 (Precision.BF16, AttentionBackend.SDPA)):  # fmt: skip
+        config = SDSConfig(
+            weights=WeightSource.TINY_RANDOM, precision=precision, attention=attention,
+            resolution=16, vae=VaeEncodeConfig(sample_posterior=False),
+        )  # fmt: skip
+        guidance = build_guidance(config, "a corgi", device="cuda")
+        frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
+        frames = frames.cuda().requires_grad_()
+        cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
+        out = guidance(GuidanceInput(frames, cams.to("cuda"), 5, 10))
+        out.loss.backward()
+        results.append((out.loss.detach().cpu(), frames.grad.cpu()))
+    (loss32, grad32), (loss16, grad16) = results
+    torch.testing.assert_close(loss16, loss32, rtol=2e-2, atol=0)
+    torch.testing.assert_close(grad16, grad32, rtol=5e-2, atol=5e-2 * float(grad32.abs().max()))
