@@ -405,7 +405,9 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
             overrides=overrides or [],
         )
         from textmesh4d.doctor import detect_device, estimate_line
+        from textmesh4d.pipeline import check_priors
 
+        check_priors(cfg)  # missing weights fail first, as generate() would, before the count
         typer.echo(estimate_line(cfg, detect_device(cfg.device)), err=True)
         if out is None:
             slug = _re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
