@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
+import torch
 
 from textmesh4d.cli import main
 from textmesh4d.doctor import (
@@ -94,3 +95,9 @@ def test_disk_short_of_the_missing_models_is_a_reason(monkeypatch, tmp_path):
     monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10, 9, 1))
     report = diagnose("paper", _gpu(80))
     assert any("not enough disk" in r for r in report.reasons)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a machine without CUDA")
+def test_asking_for_cuda_without_it_is_a_one_line_error(capsys):
+    assert main(["doctor", "--preset", "cpu-tiny", "--device", "cuda"]) == 2
+    assert "sees no CUDA device" in capsys.readouterr().err

@@ -15,6 +15,8 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from textmesh4d.errors import ConfigError
+
 GO, NO_GO = 0, 3
 """Exit codes of ``doctor``: 0 go, 3 no-go (1 and 2 are usage and input errors)."""
 GIB = 2**30
@@ -126,6 +128,8 @@ def detect_device(name: str = "auto") -> DeviceInfo:
 
     from textmesh4d.flops import gpu_peak
 
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {name}: torch {torch.__version__} sees no CUDA device")
     want_cuda = name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())
     if want_cuda and torch.cuda.is_available():
         index = torch.device(name if name != "auto" else "cuda").index or 0
