@@ -99,3 +99,25 @@ def test_bf16_sdpa_on_cuda_is_the_fp32_math_result_to_bf16_tolerance():
     (loss32, grad32), (loss16, grad16) = results
     torch.testing.assert_close(loss16, loss32, rtol=2e-2, atol=0)
     torch.testing.assert_close(grad16, grad32, rtol=5e-2, atol=5e-2 * float(grad32.abs().max()))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_compiled_unet_on_cuda_gives_the_eager_result_to_float_tolerance():
+    results = []
+    for compiled in (False, True):
+        config = SDSConfig(
+            weights=WeightSource.TINY_RANDOM, precision=Precision.FP32, resolution=16,
+            vae=VaeEncodeConfig(sample_posterior=False),
+        )  # fmt: skip
+        config.loading.compile = compiled
+        guidance = build_guidance(config, "a corgi", device="cuda")
+        assert compiled == hasattr(guidance.components.unet, "_orig_mod")
+        frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
+        frames = frames.cuda().requires_grad_()
+        cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
+        out = guidance(GuidanceInput(frames, cams.to("cuda"), 5, 10))
+        out.loss.backward()
+        results.append((out.loss.detach().cpu(), frames.grad.cpu()))
+    torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-4, atol=0)
+    torch.testing.assert_close(results[1][1], results[0][1], rtol=1e-3, atol=1e-6)

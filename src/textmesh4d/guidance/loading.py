@@ -37,6 +37,9 @@ class ModelLoadingConfig:
     """Weight dtype: fp16 on CUDA and fp32 on CPU by default (text encoders stay fp32)."""
     attention: AttentionBackend = AttentionBackend.SDPA
     """Attention kernel of the UNets (SDPA: flash / memory-efficient kernels on CUDA)."""
+    compile: bool = False
+    """``torch.compile`` the UNet when the prior is built on CUDA (fused kernels: equal to
+    float tolerance, not bitwise; the first calls pay the compilation); ignored elsewhere."""
 
 
 def _flat_property(name: str) -> property:

@@ -114,4 +114,7 @@ def build_guidance(
         guidance = VSD(parts, prompt, config, lora)
     else:
         guidance = VideoSDS(parts, prompt, config)
-    return guidance.to(device)
+    guidance = guidance.to(device)
+    if config.loading.compile and device.type == "cuda":  # after the attention processors
+        parts.unet = torch.compile(parts.unet)
+    return guidance
