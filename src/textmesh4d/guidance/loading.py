@@ -20,8 +20,9 @@ from textmesh4d.guidance.score_distillation import AttentionBackend, Precision, 
 
 T = TypeVar("T")
 
-FLAT_KEYS = ("weights", "precision", "attention")
-"""The loading fields that prior configs used to hold directly (still accepted)."""
+FLAT_KEYS = ("weights", "precision", "attention", "compile")
+"""The loading fields a prior config also takes directly (the first three it used to hold;
+``priors.sds.compile`` as ``priors.sds.loading.compile``)."""
 
 
 @dataclass
