@@ -174,3 +174,38 @@ def test_floor_is_flops_over_peak():
     h100 = next(g for g in GPUS if g.name.startswith("H100"))
     assert floor_seconds(989.4e12 * 60, h100) == pytest.approx(60.0)
     assert floor_seconds(989.4e12 * 60, h100, 0.4) == pytest.approx(150.0)
+
+
+def test_phase_counts_follow_the_levers():
+    """On cpu-tiny's priors: keeping the activations drops exactly the recompute entries,
+    and SD on half the views halves SD's encodes and UNet batch."""
+    from textmesh4d.flops_phases import phase_counts
+    from textmesh4d.pipeline import resolve_config
+
+    cfg = resolve_config("cpu-tiny", prompt="a panda")
+    for prior in (cfg.priors.mvdream, cfg.priors.sds, cfg.priors.video):
+        prior.vae.checkpoint = prior.vae.checkpoint_auto = True
+    checkpointed, kept = phase_counts(cfg), phase_counts(cfg, activations_fit=True)
+    for a, b in zip(checkpointed, kept):
+        recompute = sum(c.flops for c in a.components if "VAE recompute" in c.name)
+        assert recompute > 0
+        assert a.step_flops - b.step_flops == pytest.approx(recompute, rel=1e-12)
+    cfg.priors.sds.views_per_step = 2
+    half = {c.name: c.flops for c in phase_counts(cfg, activations_fit=True)[0].components}
+    full = {c.name: c.flops for c in kept[0].components}
+    views = cfg.static.views.views
+    assert half["SD VAE encode ×2"] == pytest.approx(full[f"SD VAE encode ×{views}"] * 2 / views)
+    assert "SD UNet, batch 4, 8×8" in half and f"SD UNet, batch {2 * views}, 8×8" in full
+
+
+def test_the_generate_estimate_is_the_count_over_the_peak():
+    from textmesh4d.doctor import DeviceInfo, estimate_line, run_estimate
+    from textmesh4d.flops_phases import phase_counts, run_flops
+    from textmesh4d.pipeline import resolve_config
+
+    cfg = resolve_config("cpu-tiny", prompt="a panda")
+    device = DeviceInfo("posed", "cuda", 2**34, 2**34, 100.0, "posed")
+    flops, peak, plausible = run_estimate(cfg, device)
+    assert flops == run_flops(phase_counts(cfg))
+    assert peak == pytest.approx(flops / 100e12) and plausible == pytest.approx(peak / 0.4)
+    assert estimate_line(cfg, device).startswith(f"estimate: {flops / 1e15:.3g} PFLOP")
