@@ -20,8 +20,9 @@ from textmesh4d.guidance.score_distillation import AttentionBackend, Precision, 
 
 T = TypeVar("T")
 
-FLAT_KEYS = ("weights", "precision", "attention")
-"""The loading fields that prior configs used to hold directly (still accepted)."""
+FLAT_KEYS = ("weights", "precision", "attention", "compile")
+"""The loading fields a prior config also takes directly (the first three it used to hold;
+``priors.sds.compile`` as ``priors.sds.loading.compile``)."""
 
 
 @dataclass
@@ -37,6 +38,9 @@ class ModelLoadingConfig:
     """Weight dtype: fp16 on CUDA and fp32 on CPU by default (text encoders stay fp32)."""
     attention: AttentionBackend = AttentionBackend.SDPA
     """Attention kernel of the UNets (SDPA: flash / memory-efficient kernels on CUDA)."""
+    compile: bool = False
+    """``torch.compile`` the UNet when the prior is built on CUDA (fused kernels: equal to
+    float tolerance, not bitwise; the first calls pay the compilation); ignored elsewhere."""
 
 
 def _flat_property(name: str) -> property:
