@@ -11,9 +11,11 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -253,14 +255,52 @@ def test_status_table_lists_every_job_and_counts_them():
 
 
 # --------------------------------------------------------------------------- on Ray
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
-def cluster():
-    """A local Ray cluster of 2 CPUs for this module; yields its address."""
+def s3_server():
+    """moto's S3 server on a free loopback port, its bucket ``test-bucket``, and the standard
+    AWS variables pointing at it (set before the cluster starts: Ray's workers inherit them)."""
+    pytest.importorskip("s3fs")
+    moto_server = pytest.importorskip("moto.server")
+    import boto3
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
+    port = _free_port()
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {
+        "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        boto3.client("s3").create_bucket(Bucket="test-bucket")
+        yield env
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster(s3_server):
+    """A local Ray cluster of 2 CPUs and 2 GPUs that only Ray's scheduler sees (no device is
+    used: Ray reserves ``num_gpus`` and sets CUDA_VISIBLE_DEVICES) for this module; yields its
+    address. Its workers reach the module's S3 server through the AWS variables."""
     import ray
 
     temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths are limited
     ray.init(
         num_cpus=2,
+        num_gpus=2,
         include_dashboard=False,
         log_to_driver=False,
         configure_logging=False,  # Ray's handler would outlive pytest's captured stderr
@@ -294,6 +334,8 @@ def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
         "--address",
         address,
         "--quiet",
+        "--gpus-per-job",  # the cluster's GPUs are declared only: these jobs take none
+        "0",
         *SETS,
     ]
 
@@ -517,3 +559,126 @@ def test_report_page_in_headless_chromium_shows_every_job_and_sorts(whole):
         finally:
             browser.close()
     assert problems == []
+
+
+# --------------------------------------------------------------------------- object storage
+BUCKET = "test-bucket"
+
+
+def _bucket(prefix: str) -> dict[str, tuple[str, object]]:
+    """Key (relative to ``prefix``) → (ETag, LastModified) of every object under it."""
+    import boto3
+
+    client = boto3.client("s3")
+    out = {}
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix):
+        for o in page.get("Contents", []):
+            out[o["Key"][len(prefix) + 1 :]] = (o["ETag"], o["LastModified"])
+    return out
+
+
+def _get(key: str) -> bytes | None:
+    import boto3
+
+    try:
+        return boto3.client("s3").get_object(Bucket=BUCKET, Key=key)["Body"].read()
+    except boto3.client("s3").exceptions.NoSuchKey:
+        return None
+
+
+def _s3_manifest(prefix: str) -> list[ManifestEntry]:
+    data = _get(f"{prefix}/manifest.jsonl")
+    lines = (data or b"").decode().splitlines()
+    return [ManifestEntry.from_dict(json.loads(line)) for line in lines if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def s3_batch(whole, cluster, tmp_path_factory):
+    """Three jobs to s3://test-bucket/runs: the driver SIGKILLed once the first job is done,
+    then the same command again. Returns what the bucket held between the two."""
+    folder = tmp_path_factory.mktemp("s3")
+    prompts = folder / "three.jsonl"
+    prompts.write_text("".join(json.dumps(p) + "\n" for p in PROMPTS[:3]))
+    uri = f"s3://{BUCKET}/runs"
+    args = batch_args(prompts, uri, cluster)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "textmesh4d", *args],
+        env={**os.environ, "PYTHONPATH": str(SRC)},
+        cwd=folder,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    done: list[ManifestEntry] = []
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not done:
+        done = [e for e in _s3_manifest("runs") if e.status == "done"]
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert done, (proc.returncode, err.decode()[-3000:])
+    snapshot = None
+    for _ in range(100):  # until the killed driver's tasks have stopped uploading
+        now = _bucket("runs")
+        if now == snapshot:
+            break
+        snapshot = now
+        time.sleep(1.0)
+    interrupted = [
+        e.job
+        for e in _s3_manifest("runs")
+        if f"{e.job}/checkpoints/latest.pt" in snapshot
+        and not json.loads(_get(f"runs/{e.job}/metrics.json") or b"{}").get("finished")
+    ]
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        code = main(args)
+    finally:
+        os.chdir(cwd)
+    return uri, folder, code, snapshot, [e.job for e in done], interrupted
+
+
+@ON_RAY
+def test_a_batch_to_s3_resumes_after_sigkill_and_ends_with_every_run_in_the_bucket(
+    s3_batch, whole, tmp_path, capsys
+):
+    uri, folder, code, snapshot, done, interrupted = s3_batch
+    reference, _ = whole
+    assert code == 0
+    assert not (folder / "s3:").exists()  # nothing written to a local folder named after the URL
+    entries = _s3_manifest("runs")
+    assert [e.prompt for e in entries] == [p["prompt"] for p in PROMPTS[:3]]
+    assert [e.status for e in entries] == ["done"] * 3
+    assert interrupted, snapshot.keys()  # the long job was stopped with its checkpoint uploaded
+    now = _bucket("runs")
+    for job in done:  # finished before the kill: not one object rewritten
+        mine = {k: v for k, v in snapshot.items() if k.startswith(f"{job}/")}
+        assert mine and {k: now[k] for k in mine} == mine, job
+    for job in interrupted:
+        assert b"resuming at stage" in _get(f"runs/{job}/run.log")
+    for e in entries:
+        assert json.loads(_get(f"runs/{e.job}/metrics.json"))["finished"] is True
+        assert {"glb", "gif", "png"} <= set(e.exports)
+        local = tmp_path / e.job
+        local.mkdir()
+        for name in ("result.safetensors", "animation.glb"):
+            (local / name).write_bytes(_get(f"runs/{e.job}/{name}"))
+        _same_results(reference / e.run_dir, local)  # as if never interrupted
+        assert not any(k.startswith(f"{e.job}/.") or "/.tmp" in k for k in now if e.job in k)
+    assert main(["batch", "--status", uri]) == 0
+    assert (
+        capsys.readouterr().out.strip().endswith("3 done, 0 failed, 0 running, 0 pending of 3 jobs")
+    )
+
+
+@ON_RAY
+def test_report_of_an_s3_batch_writes_the_page_into_the_bucket(s3_batch, capsys):
+    uri = s3_batch[0]
+    assert main(["report", uri]) == 0
+    assert f"wrote {uri}/report.html" in capsys.readouterr().out
+    page = _get("runs/report.html").decode()
+    assert page.count('<section class="entry"') == 3
+    for e in _s3_manifest("runs"):  # the previews the bucket holds, by their relative paths
+        assert f'src="{e.exports["gif"]}"' in page
+    rows = list(csv.DictReader(_get("runs/report.csv").decode().splitlines()))
+    assert [r["status"] for r in rows] == ["done"] * 3

@@ -46,3 +46,18 @@ class RunStopped(TextMesh4DError):
     """A run stopped on request (its stop file) after writing a checkpoint; resume continues it."""
 
     exit_code: int = 130
+
+
+class StorageError(TextMesh4DError):
+    """A write of a run failed for want of storage: no space left, a read-only file system,
+    no permission, or an object store that refuses it (its bucket missing, no credentials).
+
+    The message names the path (and the space it needed where known) and how to continue."""
+
+    exit_code: int = 74  # EX_IOERR of sysexits.h
+
+
+class RunInterrupted(TextMesh4DError):
+    """A run was interrupted (Ctrl-C, SIGINT) between two checkpoints; resume continues it."""
+
+    exit_code: int = 130

@@ -21,7 +21,12 @@ def batch_command(
         ),
     ] = None,
     out: Annotated[
-        Path | None, typer.Option("--out", help="Batch directory: one run directory per job.")
+        str | None,
+        typer.Option(
+            "--out",
+            help="Batch directory: one run directory per job. A local folder, or a URL of "
+            "object storage: s3://bucket/prefix, gs://bucket/prefix, any fsspec URL.",
+        ),
     ] = None,
     prompt_set: Annotated[
         str | None,
@@ -65,7 +70,8 @@ def batch_command(
         typer.Option("--force", help="Start every job again, finished ones too (replacing files)."),
     ] = False,
     status: Annotated[
-        Path | None, typer.Option("--status", help="Print the manifest of batch directory DIR.")
+        str | None,
+        typer.Option("--status", help="Print the manifest of batch directory DIR (or URL)."),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
@@ -75,14 +81,19 @@ def batch_command(
     from textmesh4d.errors import ConfigError
 
     if status is not None:
-        typer.echo(status_table(read_manifest(status)))
+        from textmesh4d.batch.storage import pulled
+
+        with pulled(status, manifest_only=True) as (view, _):
+            typer.echo(status_table(read_manifest(view)))
         return
     if (prompts is None) == (prompt_set is None):
         raise ConfigError("give a prompt file or --prompt-set NAME (one of them)")
     if out is None:
         raise ConfigError("give the batch directory: --out DIR")
     from textmesh4d.batch.driver import BatchConfig, run_batch
+    from textmesh4d.batch.storage import check_uri
 
+    check_uri(out)
     source = prompt_set_path(prompt_set) if prompt_set else prompts
     jobs = make_jobs(
         read_prompts(source),
@@ -99,7 +110,7 @@ def batch_command(
     )
     again = ["textmesh4d", "batch"]
     again += ["--prompt-set", prompt_set] if prompt_set else [str(prompts)]
-    again += ["--out", str(out), "--preset", preset, "--seeds", seeds]
+    again += ["--out", out, "--preset", preset, "--seeds", seeds]
     again += [a for o in overrides or () for a in ("--set", o)]
     again += ["--address", address, "--cpus-per-job", f"{cpus_per_job:g}"]
     again += ["--gpus-per-job", f"{gpus_per_job:g}"] if gpus_per_job is not None else []
@@ -115,12 +126,25 @@ def batch_command(
 
 def report_command(
     directory: Annotated[
-        Path, typer.Argument(help="A batch directory (with manifest.jsonl) or one run directory.")
+        str,
+        typer.Argument(
+            help="A batch directory (with manifest.jsonl) or one run directory; a local folder "
+            "or a URL (s3://bucket/prefix)."
+        ),
     ],
 ) -> None:
     """Write DIR/report.html (opens from disk) and DIR/report.csv: previews, metrics, loss curves."""
-    from textmesh4d.batch.report import write_report
+    from textmesh4d.batch.report import REPORT_CSV, REPORT_HTML, write_report
+    from textmesh4d.batch.storage import open_store, pulled
 
-    html, csv = write_report(directory)
-    typer.echo(f"wrote {html}")
-    typer.echo(f"wrote {csv}")
+    store = open_store(directory)
+    if not store.remote:
+        html, csv = write_report(directory)
+        typer.echo(f"wrote {html}")
+        typer.echo(f"wrote {csv}")
+        return
+    with pulled(directory) as (view, files):
+        write_report(view, files=files)
+        for name in (REPORT_HTML, REPORT_CSV):
+            store.put_file(view / name, name)
+            typer.echo(f"wrote {store.url(name)}")

@@ -24,7 +24,9 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import sys
+import tempfile
 import time
 import traceback
 from dataclasses import dataclass
@@ -42,6 +44,7 @@ from textmesh4d.batch.manifest import (
     summarize_run,
     write_manifest,
 )
+from textmesh4d.batch.storage import Store, local_path, open_store
 from textmesh4d.config import param, to_dict, validate
 from textmesh4d.errors import OutputExistsError, TextMesh4DError
 
@@ -49,6 +52,20 @@ log = logging.getLogger(__name__)
 
 LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
 """Object store of a local cluster: tasks return small dicts (results stay on disk)."""
+
+
+REMOTE_POLL_SECONDS = 2.0
+"""Seconds between the driver's downloads of the running jobs' metrics from object storage."""
+RESULT_KEYS = (
+    "attempt_seconds",
+    "peak_memory",
+    "node",
+    "node_id",
+    "cuda_visible_devices",
+    "started_at",
+    "ended_at",
+)
+"""What a task's return value sets in its manifest entry."""
 
 
 class BatchError(TextMesh4DError):
@@ -77,18 +94,62 @@ class BatchConfig:
 
 
 # --------------------------------------------------------------------------- the task
-def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
+def execute_job(config: dict[str, Any], run_dir: str, gpus: float = 0.0) -> dict[str, Any]:
     """Run one job in a Ray worker: resume a started run, start a new one, skip a finished one.
 
-    ``config`` is the job's resolved PipelineConfig as a dict. Returns status (done/failed),
-    error (one line), attempt_seconds, peak_memory (the task's own measurement, which the
-    manifest keeps where the run's metrics.json has none) and node. The project's errors and any
-    other exception become a failed status (the traceback of the latter goes to run.log).
+    ``config`` is the job's resolved PipelineConfig as a dict, ``gpus`` the GPUs it reserved;
+    ``run_dir`` a local folder or the
+    URL of the run in an object store (the job then runs in a scratch folder on this node:
+    :func:`~textmesh4d.batch.storage.scratch_run`). Returns status (done/failed), error (one
+    line), attempt_seconds, peak_memory (the task's own measurement, which the manifest keeps
+    where the run's metrics.json has none), node, node_id, cuda_visible_devices, started_at and
+    ended_at. The project's errors and any other exception become a failed status (the
+    traceback of the latter goes to run.log).
     """
     import ray
 
-    if not ray.get_gpu_ids():
+    from textmesh4d.batch.storage import is_remote, scratch_run
+
+    started_at = time.time()
+    context = ray.get_runtime_context()
+    gpu_ids = [str(i) for i in context.get_accelerator_ids().get("GPU", [])]
+    if not gpu_ids:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""  # a CPU job sees no GPU (Ray leaves it set)
+    record = {
+        "node": ray.util.get_node_ip_address(),
+        "node_id": context.get_node_id(),
+        "cuda_visible_devices": ",".join(gpu_ids),
+    }
+    try:
+        _check_device(gpus, str(config.get("preset")))
+    except TextMesh4DError as exc:
+        result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}
+        return {**result, **record, "started_at": started_at, "ended_at": time.time()}
+    if is_remote(run_dir):
+        try:
+            with scratch_run(run_dir) as (local, _):
+                result = _run_job(config, str(local))
+        except TextMesh4DError as exc:  # a download or an upload failed
+            result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}
+    else:
+        result = _run_job(config, run_dir)
+    return {**result, **record, "started_at": started_at, "ended_at": time.time()}
+
+
+def _check_device(gpus: float, preset: str) -> None:
+    """A GPU share must hold the preset's measured peak on this node's card."""
+    if not 0 < gpus < 1:
+        return
+    import torch
+
+    from textmesh4d.batch.gpus import check_share
+
+    if torch.cuda.is_available():
+        check_share(gpus, preset, torch.cuda.get_device_properties(0).total_memory)
+
+
+def _run_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """The pipeline on the local run directory ``run_dir``: status, error, time, peaks."""
     import torch
 
     from textmesh4d.config import from_dict
@@ -123,7 +184,6 @@ def execute_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
         "error": error,
         "attempt_seconds": time.perf_counter() - start,
         "peak_memory": peak,
-        "node": ray.util.get_node_ip_address(),
     }
 
 
@@ -159,7 +219,8 @@ def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEn
         elif state == "done":
             previous = old.get(job.name)
             if previous is not None:
-                entry.node, entry.attempt_seconds = previous.node, previous.attempt_seconds
+                for key in RESULT_KEYS:  # the attempt that finished it
+                    setattr(entry, key, getattr(previous, key))
             entry = summarize_run(dataclasses.replace(entry, status="done"), out)
         elif state == "started":
             try:
@@ -213,15 +274,19 @@ def _connect(address: str) -> bool:
     return True
 
 
-def _resources(config: BatchConfig) -> tuple[float, float]:
-    """(CPUs, GPUs) per job, checked against what the cluster has."""
+def _resources(config: BatchConfig, preset: str) -> tuple[float, float]:
+    """(CPUs, GPUs) per job, checked against what the cluster has (and a GPU share against
+    the preset's measured peak: textmesh4d/batch/gpus.py)."""
     import ray
+
+    from textmesh4d.batch.gpus import check_gpus
 
     have = ray.cluster_resources()
     cpus, gpu_total = float(have.get("CPU", 0)), float(have.get("GPU", 0))
     gpus = config.gpus_per_job
     if gpus is None:
         gpus = 1.0 if gpu_total >= 1 else 0.0
+    check_gpus(gpus, preset)
     if config.cpus_per_job > cpus or gpus > gpu_total:
         raise BatchError(
             f"a job asks for {config.cpus_per_job:g} CPUs and {gpus:g} GPUs; the Ray cluster has "
@@ -250,46 +315,96 @@ def run_batch(
 ) -> list[ManifestEntry]:
     """Run ``jobs`` into the batch directory ``out``; returns the final manifest entries.
 
-    ``command`` is what a Ctrl-C message tells the user to run again (default: a generic
-    hint). Raises ConfigError / ModelNotAvailableError / OutputExistsError / BatchError
-    before any job starts; a job's own failure is in its entry, not raised.
+    ``out`` is a local folder or a URL of an fsspec file system (``s3://bucket/prefix``:
+    textmesh4d/batch/storage.py). ``command`` is what a Ctrl-C message tells the user to run
+    again (default: a generic hint). Raises ConfigError / ModelNotAvailableError /
+    OutputExistsError / StorageError / BatchError before any job starts; a job's own failure
+    is in its entry, not raised.
     """
-    import ray
-
     config = config or BatchConfig()
     validate(config)
-    out = Path(out)
-    if (
-        out.is_dir()
-        and not config.force
-        and not manifest_path(out).is_file()
-        and any(out.iterdir())
-    ):
+    store = open_store(out)
+    if not store.remote:
+        return _run_batch(jobs, BatchView(store, local_path(out)), config, progress, command)
+    store.check_writable()
+    view = Path(tempfile.mkdtemp(prefix="textmesh4d-batch-"))
+    try:
+        return _run_batch(jobs, BatchView(store, view), config, progress, command)
+    finally:
+        shutil.rmtree(view, ignore_errors=True)
+
+
+class BatchView:
+    """The batch directory as the driver reads it: the local folder itself, or a local view
+    of a URL's manifest and each job's config.json and metrics.json (:meth:`pull`)."""
+
+    def __init__(self, store: Store, path: Path) -> None:
+        self.store, self.path = store, path
+        self._pulled = 0.0
+
+    def pull(self, names: list[str], *, every: float = 0.0) -> None:
+        """Download the runs' state files (remote only; at most once per ``every`` seconds)."""
+        if not self.store.remote or time.monotonic() - self._pulled < every:
+            return
+        self._pulled = time.monotonic()
+        for name in names:
+            for file in ("config.json", "metrics.json"):
+                if not self.store.get_file(f"{name}/{file}", self.path / name / file):
+                    (self.path / name / file).unlink(missing_ok=True)
+
+    def target(self, name: str) -> str:
+        """Where the task of job ``name`` runs: its folder, or its URL."""
+        return self.store.url(name) if self.store.remote else str(self.path / name)
+
+    def write_manifest(self, entries: list[ManifestEntry]) -> None:
+        write_manifest(self.path, entries)
+        if self.store.remote:
+            self.store.put_file(manifest_path(self.path), MANIFEST_NAME)
+
+    def forget(self, name: str) -> None:
+        """Remove what makes a run resumable or finished (``--force``)."""
+        for file in ("config.json", "metrics.json", "checkpoints/latest.pt"):
+            (self.path / name / file).unlink(missing_ok=True)
+            if self.store.remote:
+                self.store.rm(f"{name}/{file}")
+
+
+def _run_batch(jobs, view: BatchView, config: BatchConfig, progress, command):
+    import ray
+
+    out, store = view.path, view.store
+    if store.remote:
+        files = store.files()
+        busy = bool(files) and MANIFEST_NAME not in files
+        if store.get_file(MANIFEST_NAME, manifest_path(out)):
+            view.pull([job.name for job in jobs])
+    else:
+        if out.exists() and not out.is_dir():
+            raise OutputExistsError(f"{out} exists and is not a folder")
+        busy = out.is_dir() and not manifest_path(out).is_file() and any(out.iterdir())
+    if busy and not config.force:
         raise OutputExistsError(
-            f"{out} is not empty and holds no {MANIFEST_NAME}; pass --force to use it"
+            f"{store.uri} is not empty and holds no {MANIFEST_NAME}; pass --force to use it"
         )
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f"{out} exists and is not a folder")
     entries, configs = plan_batch(jobs, out, config.force)
     check_models([c for c, e in zip(configs, entries) if e.status == "pending"])
     out.mkdir(parents=True, exist_ok=True)
-    write_manifest(out, entries)
+    view.write_manifest(entries)
     todo = [i for i, e in enumerate(entries) if e.status == "pending"]
     if not todo:
         return entries
     started = _connect(config.address)
     try:
-        cpus, gpus = _resources(config)
+        cpus, gpus = _resources(config, jobs[0].preset)
         task = ray.remote(execute_job).options(
             num_cpus=cpus, num_gpus=gpus, max_retries=config.max_retries
         )
         if config.force:
             for i in todo:  # the task starts a run whose config.json is gone from its beginning
-                for name in ("config.json", "metrics.json", "checkpoints/latest.pt"):
-                    (out / entries[i].run_dir / name).unlink(missing_ok=True)
+                view.forget(entries[i].run_dir)
         seen = {i: _mtime(out / entries[i].run_dir) for i in todo}
-        refs = {task.remote(configs[i], str(out / entries[i].run_dir)): i for i in todo}
-        _drive(refs, entries, seen, out, config, progress, command)
+        refs = {task.remote(configs[i], view.target(entries[i].run_dir), gpus): i for i in todo}
+        _drive(refs, entries, seen, view, config, progress, command)
     finally:
         if started:
             ray.shutdown()
@@ -303,9 +418,11 @@ def _mtime(run_dir: Path) -> float | None:
         return None
 
 
-def _drive(refs, entries, seen, out, config, progress, command) -> None:
+def _drive(refs, entries, seen, view: BatchView, config, progress, command) -> None:
     """Wait for the tasks, rewrite the manifest on every change; Ctrl-C stops cleanly."""
     import ray
+
+    out = view.path
 
     def counts() -> dict[str, int]:
         return {s: sum(e.status == s for e in entries) for s in ("done", "failed", "running")}
@@ -324,14 +441,16 @@ def _drive(refs, entries, seen, out, config, progress, command) -> None:
                     result = ray.get(ref)
                 except ray.exceptions.RayError as exc:
                     result = {"status": "failed", "error": _task_error(exc, config.max_retries)}
+                view.pull([entries[i].run_dir])
                 e = entries[i]
                 e.status, e.error = result["status"], result.get("error")
-                for key in ("attempt_seconds", "peak_memory", "node"):
+                for key in RESULT_KEYS:
                     if result.get(key) is not None:
                         setattr(e, key, result[key])
                 entries[i] = summarize_run(e, out)
                 bar.update(1)
                 changed = True
+            view.pull([entries[i].run_dir for i in refs.values()], every=REMOTE_POLL_SECONDS)
             for i in refs.values():  # a job is running once its run directory moves
                 now = _mtime(out / entries[i].run_dir)
                 if now != seen[i]:
@@ -341,7 +460,7 @@ def _drive(refs, entries, seen, out, config, progress, command) -> None:
                     )
                     changed = True
             if changed:
-                write_manifest(out, entries)
+                view.write_manifest(entries)
                 bar.set_postfix(counts(), refresh=True)
     except KeyboardInterrupt:
         for ref in refs:
@@ -349,10 +468,10 @@ def _drive(refs, entries, seen, out, config, progress, command) -> None:
         for e in entries:
             if e.status == "running":
                 e.status = "pending"
-        write_manifest(out, entries)
+        view.write_manifest(entries)
         bar.close()
         c = counts()
-        again = command or f"the same textmesh4d batch command (--out {out})"
+        again = command or f"the same textmesh4d batch command (--out {view.store.uri})"
         print(
             f"stopped: {c['done']} done, {c['failed']} failed, {len(refs)} not finished "
             f"(their last checkpoints are kept); to continue, run {again}",

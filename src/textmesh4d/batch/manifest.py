@@ -66,6 +66,14 @@ class ManifestEntry:
     """A failed job's one-line error."""
     node: str | None = None
     """Address of the Ray node that last ran the job."""
+    node_id: str | None = None
+    """Ray's id of that node (two raylets on one machine share an address)."""
+    cuda_visible_devices: str | None = None
+    """The GPU ids Ray gave the job's last attempt (its CUDA_VISIBLE_DEVICES; empty: none)."""
+    started_at: float | None = None
+    """When the job's last attempt started (seconds since the epoch, on its node's clock)."""
+    ended_at: float | None = None
+    """When the job's last attempt ended (seconds since the epoch, on its node's clock)."""
 
     def to_json(self) -> str:
         """The entry as one line of JSON."""

@@ -120,8 +120,14 @@ def table_rows(entries: list[ManifestEntry]) -> list[dict[str, object]]:
     return rows
 
 
-def write_report(directory: str | Path, config: ReportConfig | None = None) -> tuple[Path, Path]:
-    """Write ``DIR/report.html`` and ``DIR/report.csv``; returns their paths."""
+def write_report(
+    directory: str | Path, config: ReportConfig | None = None, *, files: set[str] | None = None
+) -> tuple[Path, Path]:
+    """Write ``DIR/report.html`` and ``DIR/report.csv``; returns their paths.
+
+    ``files``: the files DIR holds, relative to it, when DIR is a local view of object storage
+    that holds only the manifest and metrics (None: look at the disk).
+    """
     config = config or ReportConfig()
     validate(config)
     directory = Path(directory)
@@ -133,7 +139,8 @@ def write_report(directory: str | Path, config: ReportConfig | None = None) -> t
     for row in rows:
         writer.writerow({k: "" if v is None else v for k, v in row.items()})
     csv_path = write_text(directory / REPORT_CSV, buf.getvalue())
-    html_path = write_text(directory / REPORT_HTML, render_page(entries, rows, directory, config))
+    page = render_page(entries, rows, directory, config, files=files)
+    html_path = write_text(directory / REPORT_HTML, page)
     return html_path, csv_path
 
 
@@ -159,9 +166,15 @@ def _anchor(job: str) -> str:
 
 
 def render_page(
-    entries: list[ManifestEntry], rows: list[dict], directory: Path, config: ReportConfig
+    entries: list[ManifestEntry],
+    rows: list[dict],
+    directory: Path,
+    config: ReportConfig,
+    *,
+    files: set[str] | None = None,
 ) -> str:
-    """The whole report.html (paths of images relative to ``directory``)."""
+    """The whole report.html (paths of images relative to ``directory``; ``files`` as in
+    :func:`write_report`)."""
     counts = {
         s: sum(e.status == s for e in entries) for s in ("done", "failed", "running", "pending")
     }
@@ -180,7 +193,7 @@ def render_page(
                 shown = f'<a href="#{_anchor(e.job)}">{shown}</a>'
             cells.append(f'<td data-value="{_esc("" if v is None else v)}">{shown}</td>')
         body.append(f'<tr data-job="{_esc(e.job)}">{"".join(cells)}</tr>')
-    sections = "\n".join(_entry(e, directory, config) for e in entries)
+    sections = "\n".join(_entry(e, directory, config, files) for e in entries)
     return _PAGE.format(
         title=_esc(config.title),
         summary=_esc(f"{len(entries)} jobs: {summary}" if entries else "no jobs"),
@@ -192,7 +205,7 @@ def render_page(
     )
 
 
-def _entry(e: ManifestEntry, directory: Path, config: ReportConfig) -> str:
+def _entry(e: ManifestEntry, directory: Path, config: ReportConfig, files: set[str] | None) -> str:
     metrics = read_metrics(directory / e.run_dir) or {}
     parts = [f'<section class="entry" id="{_anchor(e.job)}" data-job="{_esc(e.job)}">']
     parts.append(f"<h2>{_esc(e.prompt)}</h2>")
@@ -204,7 +217,11 @@ def _entry(e: ManifestEntry, directory: Path, config: ReportConfig) -> str:
     if note:
         parts.append(f'<p class="note">{_esc(note)}</p>')
     media = []
-    exports = {k: v for k, v in e.exports.items() if (directory / v).is_file()}
+    exports = {
+        k: v
+        for k, v in e.exports.items()
+        if ((directory / v).is_file() if files is None else Path(v).as_posix() in files)
+    }
     if "gif" in exports:
         media.append(
             _figure(f'<img src="{_url(exports["gif"])}" alt="animated preview">', "preview")
