@@ -484,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
             warnings.showwarning = _show_warning
             result = app(args=argv, standalone_mode=False)
     except TextMesh4DError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        # a run stopped or interrupted (130) says where, which is not an error of the user's
+        print(f"{'' if exc.exit_code == 130 else 'error: '}{exc}", file=sys.stderr)
         return exc.exit_code
     except (typer.Abort, KeyboardInterrupt):
         print("interrupted", file=sys.stderr)

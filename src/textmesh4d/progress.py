@@ -7,7 +7,9 @@ optimization step and at every phase change::
      "losses": {"loss": 0.41, "eikonal": 0.02}, "elapsed_seconds": 12.5,
      "remaining_seconds": 4.1, "updated": 1766380000.0, "pid": 4242}
 
-``state`` is ``running``, then ``done`` (finished) or ``stopped`` (a stop request was honoured).
+``state`` is ``running``, then ``done`` (finished), ``stopped`` (a stop request was honoured) or
+``interrupted`` (Ctrl-C / SIGINT: the stage, phase and step are where it stopped; the run
+resumes from its last checkpoint, at or before that step).
 ``elapsed_seconds`` is the run's wall time summed over resumes; ``remaining_seconds`` is the
 current loop's estimate (its steps left times its mean step time in this execution; ``null``
 before a step has been timed, and for phases without steps).
@@ -42,6 +44,8 @@ class RunProgress:
         self._loop: tuple[str, str] | None = None
         self._loop_start = 0.0
         self._loop_first_step = 0
+        self.last: dict[str, Any] | None = None
+        """What the last :meth:`report` wrote."""
 
     def clear_stop(self) -> None:
         """Forget a stop request left from an earlier execution."""
@@ -69,21 +73,28 @@ class RunProgress:
         remaining = None
         if total > 0 and done > 0:
             remaining = (total - step) * (now - self._loop_start) / done
-        write_json(
-            self.path,
-            {
-                "state": state,
-                "stage": stage,
-                "phase": phase,
-                "step": int(step),
-                "total": int(total),
-                "losses": {k: float(v) for k, v in losses.items()},
-                "elapsed_seconds": float(elapsed),
-                "remaining_seconds": remaining,
-                "updated": time.time(),
-                "pid": os.getpid(),
-            },
-        )
+        self.last = {
+            "state": state,
+            "stage": stage,
+            "phase": phase,
+            "step": int(step),
+            "total": int(total),
+            "losses": {k: float(v) for k, v in losses.items()},
+            "elapsed_seconds": float(elapsed),
+            "remaining_seconds": remaining,
+            "updated": time.time(),
+            "pid": os.getpid(),
+        }
+        write_json(self.path, self.last)
+
+    def mark(self, state: str) -> dict[str, Any] | None:
+        """Rewrite the last report with ``state`` (e.g. ``interrupted``); returns it (None
+        when nothing was reported yet)."""
+        if self.last is None:
+            return None
+        self.last = {**self.last, "state": state, "remaining_seconds": None, "updated": time.time()}
+        write_json(self.path, self.last)
+        return self.last
 
 
 def read_progress(run_dir: str | os.PathLike) -> dict[str, Any] | None:

@@ -29,7 +29,7 @@ from typing import Any
 
 from textmesh4d.config import save_config
 from textmesh4d.errors import OutputExistsError
-from textmesh4d.fileio import write_json
+from textmesh4d.fileio import storage_errors, write_json
 
 CONFIG_NAME = "config.json"
 """File name of the resolved config inside a run directory."""
@@ -62,7 +62,8 @@ class RunDirectory:
             raise OutputExistsError(
                 f"{self.path} exists and is not empty; pass --force to reuse it"
             )
-        self.path.mkdir(parents=True, exist_ok=True)
+        with storage_errors(self.path):
+            self.path.mkdir(parents=True, exist_ok=True)
 
     def __repr__(self) -> str:
         return f"RunDirectory({str(self.path)!r})"
@@ -79,7 +80,8 @@ class RunDirectory:
                 f"run directory outputs must be relative names inside it, got {name!r}"
             )
         out = self.path / rel
-        out.parent.mkdir(parents=True, exist_ok=True)
+        with storage_errors(out.parent):
+            out.parent.mkdir(parents=True, exist_ok=True)
         return out
 
     @property
@@ -110,7 +112,8 @@ class RunDirectory:
 
     def log_handler(self, level: int = logging.INFO) -> logging.Handler:
         """A logging handler appending to ``run.log`` (attach it to any logger)."""
-        handler = logging.FileHandler(self.log_path, mode="a", encoding="utf-8")
+        with storage_errors(self.log_path):
+            handler = logging.FileHandler(self.log_path, mode="a", encoding="utf-8")
         handler.setLevel(level)
         handler.setFormatter(logging.Formatter(_LOG_FORMAT))
         return handler

@@ -9,6 +9,7 @@ progress.json and metrics.json on the way.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import random
@@ -24,7 +25,7 @@ from tqdm.auto import tqdm
 
 from textmesh4d.config import load_config, to_dict, validate
 from textmesh4d.dynamic.stage import DynamicStage
-from textmesh4d.errors import ConfigError, TextMesh4DError
+from textmesh4d.errors import ConfigError, RunInterrupted, StorageError, TextMesh4DError
 from textmesh4d.fileio import write_with
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
@@ -216,7 +217,11 @@ class _Run:
             state["dynamic"] = self._dynamic_state()
         if self.frames is not None:
             state["frames"] = self.frames
-        write_with(self.run.path_for(CHECKPOINT_NAME), lambda tmp: torch.save(state, tmp))
+        write_with(
+            self.run.path_for(CHECKPOINT_NAME),
+            lambda tmp: torch.save(state, tmp),
+            needed=_tensor_bytes(state),
+        )
         self.write_metrics(final=False)
 
     def restore(self, state: dict) -> None:
@@ -500,8 +505,30 @@ class _Run:
     def execute(self, checkpoint: dict | None) -> RunResult:
         try:
             return self._execute(checkpoint)
+        except StorageError as exc:  # the seam's line, and how to go on
+            raise StorageError(
+                f"{exc}; once it can be written, continue with: "
+                f"textmesh4d generate --resume {self.run.path}"
+            ) from None
+        except KeyboardInterrupt:
+            raise self.interrupted() from None
         finally:
             torch.set_num_threads(self.threads_at_start)
+
+    def interrupted(self) -> RunInterrupted:
+        """progress.json says ``interrupted`` where the run stood; the error says how to go on."""
+        with contextlib.suppress(TextMesh4DError):  # a full disk must not hide the interrupt
+            self.live.mark("interrupted")
+        last = self.live.last or {}
+        where = f"{last.get('stage', self.stage_name)}"
+        if last.get("phase") not in (None, last.get("stage")):
+            where += f" {last['phase']}"
+        if last.get("total"):
+            where += f" step {last['step']}/{last['total']}"
+        return RunInterrupted(
+            f"interrupted at {where}; continue from its last checkpoint with: "
+            f"textmesh4d generate --resume {self.run.path}"
+        )
 
     def _execute(self, checkpoint: dict | None) -> RunResult:
         with self.run.logging():
@@ -534,6 +561,17 @@ class _Run:
             log.info("run finished: %s", self.run.path)
             assert self.frames is not None
             return RunResult(self.run.path, canonical, self.frames, exports, metrics)
+
+
+def _tensor_bytes(obj: Any) -> int:
+    """Bytes of the tensors in a nested checkpoint state (what torch.save writes, about)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.element_size() * obj.nelement()
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
 
 
 def check_priors(config: PipelineConfig) -> None:
