@@ -38,7 +38,7 @@ from textmesh4d.batch.jobs import (
 from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table, summarize_run
 from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
 from textmesh4d.cli import main
-from textmesh4d.errors import ConfigError
+from textmesh4d.errors import ConfigError, StorageError
 from textmesh4d.export import read_sequence
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -682,3 +682,106 @@ def test_report_of_an_s3_batch_writes_the_page_into_the_bucket(s3_batch, capsys)
         assert f'src="{e.exports["gif"]}"' in page
     rows = list(csv.DictReader(_get("runs/report.csv").decode().splitlines()))
     assert [r["status"] for r in rows] == ["done"] * 3
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("uri", "message"),
+    [
+        ("nope://bucket/runs", "--out nope://bucket/runs: unknown storage scheme 'nope'"),
+        ("gs://bucket/runs", "--out gs://bucket/runs: Please install gcsfs"),
+    ],
+)
+def test_an_unsupported_url_is_refused_before_any_work(uri, message, tmp_path, monkeypatch, capsys):
+    if message.endswith("gcsfs"):
+        pytest.importorskip("fsspec")
+        if __import__("importlib").util.find_spec("gcsfs") is not None:
+            pytest.skip("gcsfs is installed: gs:// is supported here")
+    monkeypatch.chdir(tmp_path)
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
+    assert main(["batch", str(prompts), "--out", uri, "--preset", "cpu-tiny"]) == 2
+    assert message in _one_line_error(capsys)
+    assert list(tmp_path.iterdir()) == [prompts]  # no folder named after the URL
+
+
+def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):
+    import boto3
+    import s3fs
+    from moto import settings
+
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
+
+    def batch(uri: str) -> int:
+        s3fs.S3FileSystem.clear_instance_cache()  # it caches a client with the credentials
+        return main(["batch", str(prompts), "--out", uri, "--preset", "cpu-tiny", "--quiet"])
+
+    code = StorageError.exit_code
+    assert batch("s3://no-such-bucket/runs") == code
+    assert _one_line_error(capsys) == (
+        "error: cannot write s3://no-such-bucket/runs: the bucket does not exist"
+    )
+    # a user who may list and read the bucket but not write to it (moto checks IAM policies
+    # once its authentication is on)
+    iam = boto3.client("iam")
+    iam.create_user(UserName="reader")
+    read_only = {
+        "Version": "2012-10-17",
+        "Statement": [
+            {
+                "Effect": "Allow",
+                "Action": ["s3:ListBucket", "s3:GetObject"],
+                "Resource": [f"arn:aws:s3:::{BUCKET}", f"arn:aws:s3:::{BUCKET}/*"],
+            }
+        ],
+    }
+    iam.put_user_policy(UserName="reader", PolicyName="read", PolicyDocument=json.dumps(read_only))
+    key = iam.create_access_key(UserName="reader")["AccessKey"]
+    with monkeypatch.context() as m:
+        m.setattr(settings, "INITIAL_NO_AUTH_ACTION_COUNT", 0)
+        m.setenv("AWS_ACCESS_KEY_ID", key["AccessKeyId"])
+        m.setenv("AWS_SECRET_ACCESS_KEY", key["SecretAccessKey"])
+        assert batch(f"s3://{BUCKET}/denied") == code
+    assert _one_line_error(capsys) == (
+        f"error: cannot write s3://{BUCKET}/denied: no permission to write there"
+    )
+    with monkeypatch.context() as m:
+        for name in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+            m.delenv(name)
+        m.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+        m.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+        m.setenv("AWS_EC2_METADATA_DISABLED", "true")
+        assert batch(f"s3://{BUCKET}/anonymous") == code
+    assert "no credentials (set AWS_ACCESS_KEY_ID" in _one_line_error(capsys)
+    s3fs.S3FileSystem.clear_instance_cache()
+    assert not [k for k in _bucket("denied")] and not [k for k in _bucket("anonymous")]
+
+
+@ON_RAY
+def test_a_job_whose_run_directory_refuses_writes_fails_with_the_storage_line(
+    cluster, tmp_path, capsys
+):
+    # root ignores file modes: an immutable folder (chattr +i) refuses root's writes too
+    if shutil.which("chattr") is None:
+        pytest.skip("needs chattr(1)")
+    prompts = tmp_path / "p.jsonl"
+    prompts.write_text(json.dumps(PROMPTS[0]) + "\n")
+    out = tmp_path / "batch"
+    job = make_jobs(read_prompts(prompts), preset="cpu-tiny", overrides=tuple(TINY))[0]
+    (out / job.name).mkdir(parents=True)
+    if subprocess.run(["chattr", "+i", str(out / job.name)], capture_output=True).returncode:
+        pytest.skip("this file system does not take chattr +i")
+    try:
+        assert main([*batch_args(prompts, out, cluster), "--force"]) == 1
+    finally:
+        subprocess.run(["chattr", "-i", str(out / job.name)], check=True)
+    (entry,) = read_manifest(out)
+    assert entry.status == "failed"
+    assert entry.error == f"cannot write {out / job.name / 'config.json'}: permission denied"
+    assert f"failed {job.name}: {entry.error}" in capsys.readouterr().out

@@ -75,10 +75,11 @@ def storage_error(
     else:
         return None
     parts = [f"cannot write {path}: {why}"]
-    if needed is not None:
-        parts.append(f"it needs about {_mib(needed)}")
-    if free is not None and why.startswith(("no space", "the disk quota", "the write")):
-        parts.append(f"{_mib(free)} free there")
+    if why.startswith(("no space", "the disk quota", "the write", "the file is larger")):
+        if needed is not None:  # space is what is missing: how much, and how much there is
+            parts.append(f"it needs about {_mib(needed)}")
+        if free is not None:
+            parts.append(f"{_mib(free)} free there")
     return StorageError("; ".join(parts))
 
 
