@@ -13,6 +13,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -323,7 +324,8 @@ def prompt_file(tmp_path_factory):
     return path
 
 
-def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
+def batch_args(prompts: Path, out: Path | str, address: str, gpus: str = "0") -> list[str]:
+    """The batch command; by default its jobs take none of the cluster's (declared) GPUs."""
     return [
         "batch",
         str(prompts),
@@ -334,18 +336,20 @@ def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
         "--address",
         address,
         "--quiet",
-        "--gpus-per-job",  # the cluster's GPUs are declared only: these jobs take none
-        "0",
+        "--gpus-per-job",
+        gpus,
         *SETS,
     ]
 
 
 @pytest.fixture(scope="module")
 def whole(cluster, prompt_file, tmp_path_factory):
-    """The four jobs run as one uninterrupted batch."""
+    """The four jobs run as one uninterrupted batch, one (declared) GPU and half a CPU each: the
+    GPUs decide how many run at once."""
     out = tmp_path_factory.mktemp("batch") / "whole"
     start = time.perf_counter()
-    assert main(batch_args(prompt_file, out, cluster)) == 0
+    args = [*batch_args(prompt_file, out, cluster, gpus="1"), "--cpus-per-job", "0.5"]
+    assert main(args) == 0
     return out, time.perf_counter() - start
 
 
@@ -398,7 +402,7 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
     # the same command again: every job is finished, nothing runs, nothing is rewritten
     before = {e.job: _files(out / e.run_dir) for e in entries}
     capsys.readouterr()
-    assert main(batch_args(prompt_file, out, cluster)) == 0
+    assert main([*batch_args(prompt_file, out, cluster, gpus="1"), "--cpus-per-job", "0.5"]) == 0
     assert "4 done, 0 failed of 4 jobs" in capsys.readouterr().out
     assert {e.job: _files(out / e.run_dir) for e in entries} == before
     assert main(["batch", "--status", str(out)]) == 0
@@ -649,6 +653,7 @@ def test_a_batch_to_s3_resumes_after_sigkill_and_ends_with_every_run_in_the_buck
     entries = _s3_manifest("runs")
     assert [e.prompt for e in entries] == [p["prompt"] for p in PROMPTS[:3]]
     assert [e.status for e in entries] == ["done"] * 3
+    assert {e.cuda_visible_devices for e in entries} == {""}  # --gpus-per-job 0 on a GPU cluster
     assert interrupted, snapshot.keys()  # the long job was stopped with its checkpoint uploaded
     now = _bucket("runs")
     for job in done:  # finished before the kill: not one object rewritten
@@ -785,3 +790,65 @@ def test_a_job_whose_run_directory_refuses_writes_fails_with_the_storage_line(
     assert entry.status == "failed"
     assert entry.error == f"cannot write {out / job.name / 'config.json'}: permission denied"
     assert f"failed {job.name}: {entry.error}" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- GPUs
+def _overlap(a: ManifestEntry, b: ManifestEntry) -> bool:
+    return a.started_at < b.ended_at and b.started_at < a.ended_at
+
+
+@ON_RAY
+def test_one_gpu_per_job_never_puts_two_running_jobs_on_one_id(whole, cluster):
+    import ray
+
+    out, _ = whole
+    entries = read_manifest(out)
+    ids = {e.cuda_visible_devices for e in entries}
+    assert ids <= {"0", "1"} and len(ids) == 2  # one declared GPU each, both GPUs used
+    node = ray.nodes()[0]
+    assert {(e.node, e.node_id) for e in entries} == {(node["NodeManagerAddress"], node["NodeID"])}
+    for i, a in enumerate(entries):
+        assert a.started_at < a.ended_at
+        for b in entries[i + 1 :]:
+            if a.cuda_visible_devices == b.cuda_visible_devices:
+                assert not _overlap(a, b), (a.job, b.job)
+    # two jobs did run at once (half a CPU each: the two GPUs were the limit)
+    assert sum(_overlap(a, b) for a in entries for b in entries if a is not b) >= 2
+
+
+@ON_RAY
+def test_half_a_gpu_per_job_runs_two_jobs_at_once_on_one_id(whole, prompt_file, cluster, tmp_path):
+    reference, _ = whole
+    out = tmp_path / "half"
+    args = [*batch_args(prompt_file, out, cluster, gpus="0.5"), "--cpus-per-job", "0.5"]
+    assert main(args) == 0
+    entries = read_manifest(out)
+    assert [e.status for e in entries] == ["done"] * 4
+    assert {e.cuda_visible_devices for e in entries} <= {"0", "1"}
+    shared = [
+        (a.job, b.job)
+        for i, a in enumerate(entries)
+        for b in entries[i + 1 :]
+        if a.cuda_visible_devices == b.cuda_visible_devices and _overlap(a, b)
+    ]
+    assert shared, [(e.cuda_visible_devices, e.started_at, e.ended_at) for e in entries]
+    for e in entries:
+        _same_results(reference / e.run_dir, out / e.run_dir)
+
+
+@pytest.mark.parametrize(
+    ("gpus", "message"),
+    [
+        (
+            "0.5",
+            "--gpus-per-job 0.5 shares a GPU, but preset paper has no measured peak GPU memory",
+        ),
+        ("1.5", "--gpus-per-job 1.5: give a whole number above 1"),
+    ],
+)
+def test_an_unmeasured_gpu_share_is_refused_in_one_line(gpus, message):
+    from textmesh4d.batch.gpus import GpuShareError, check_gpus
+
+    with pytest.raises(GpuShareError, match=re.escape(message)):
+        check_gpus(float(gpus), "paper")
+    check_gpus(0.5, "cpu-tiny")  # runs on the CPU: any share fits
