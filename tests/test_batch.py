@@ -730,7 +730,8 @@ def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monke
     code = StorageError.exit_code
     assert batch("s3://no-such-bucket/runs") == code
     assert _one_line_error(capsys) == (
-        "error: cannot write s3://no-such-bucket/runs: the bucket does not exist"
+        "error: cannot write s3://no-such-bucket/runs: the bucket does not exist; "
+        "fix that and run the command again"
     )
     # a user who may list and read the bucket but not write to it (moto checks IAM policies
     # once its authentication is on)
@@ -754,7 +755,8 @@ def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monke
         m.setenv("AWS_SECRET_ACCESS_KEY", key["SecretAccessKey"])
         assert batch(f"s3://{BUCKET}/denied") == code
     assert _one_line_error(capsys) == (
-        f"error: cannot write s3://{BUCKET}/denied: no permission to write there"
+        f"error: cannot write s3://{BUCKET}/denied: no permission to write there; "
+        "fix that and run the command again"
     )
     with monkeypatch.context() as m:
         for name in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):

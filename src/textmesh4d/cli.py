@@ -14,7 +14,7 @@ from typing import Annotated, Optional  # noqa: F401  (typer reads these annotat
 
 import typer
 
-from textmesh4d.errors import TextMesh4DError
+from textmesh4d.errors import StorageError, TextMesh4DError
 
 app = typer.Typer(
     name="textmesh4d",
@@ -485,7 +485,10 @@ def main(argv: list[str] | None = None) -> int:
             result = app(args=argv, standalone_mode=False)
     except TextMesh4DError as exc:
         # a run stopped or interrupted (130) says where, which is not an error of the user's
-        print(f"{'' if exc.exit_code == 130 else 'error: '}{exc}", file=sys.stderr)
+        message = f"{'' if exc.exit_code == 130 else 'error: '}{exc}"
+        if isinstance(exc, StorageError) and "continue with" not in message:
+            message += "; fix that and run the command again"
+        print(message, file=sys.stderr)
         return exc.exit_code
     except (typer.Abort, KeyboardInterrupt):
         print("interrupted", file=sys.stderr)

@@ -148,7 +148,8 @@ class Store:
         return {p[cut:] for p in found if p.startswith(self.root + "/")}
 
     def get_file(self, rel: str, local: str | os.PathLike) -> bool:
-        """Download ``rel`` to ``local`` (False when the URL has no such file)."""
+        """Download ``rel`` to ``local`` (False when the URL has no such file; an unchanged
+        local copy is left as it is)."""
         Path(local).parent.mkdir(parents=True, exist_ok=True)
         try:
             data = self.fs.cat_file(self._key(rel))
@@ -158,6 +159,9 @@ class Store:
             raise storage_error(exc, self.url(rel), "read") from None
         from textmesh4d.fileio import write_bytes
 
+        with contextlib.suppress(OSError):
+            if Path(local).read_bytes() == data:
+                return True  # unchanged: its modification time still says when it last moved
         write_bytes(local, data)
         return True
 
