@@ -78,8 +78,8 @@ def storage_error(
     if why.startswith(("no space", "the disk quota", "the write", "the file is larger")):
         if needed is not None:  # space is what is missing: how much, and how much there is
             parts.append(f"it needs about {_mib(needed)}")
-        if free is not None:  # measured once the partial file is gone
-            parts.append(f"{_mib(free)} free there without the partial write")
+        if free is not None:  # when the write failed (a partial file may still hold some)
+            parts.append(f"{_mib(free)} free there")
     return StorageError("; ".join(parts))
 
 
