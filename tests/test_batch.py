@@ -266,9 +266,13 @@ def _free_port() -> int:
 def s3_server():
     """moto's S3 server on a free loopback port, its bucket ``test-bucket``, and the standard
     AWS variables pointing at it (set before the cluster starts: Ray's workers inherit them)."""
-    pytest.importorskip("s3fs")
-    moto_server = pytest.importorskip("moto.server")
-    import boto3
+    try:  # the `dev` extra's; without them only the object-storage tests are skipped
+        import boto3
+        import moto.server as moto_server
+        import s3fs  # noqa: F401
+    except ImportError:
+        yield None
+        return
 
     logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
     port = _free_port()
@@ -596,10 +600,16 @@ def _s3_manifest(prefix: str) -> list[ManifestEntry]:
     return [ManifestEntry.from_dict(json.loads(line)) for line in lines if line.strip()]
 
 
+def _need_s3(server) -> None:
+    if server is None:
+        pytest.skip("needs s3fs and moto[server] (the dev extra)")
+
+
 @pytest.fixture(scope="module")
-def s3_batch(whole, cluster, tmp_path_factory):
+def s3_batch(whole, cluster, s3_server, tmp_path_factory):
     """Three jobs to s3://test-bucket/runs: the driver SIGKILLed once the first job is done,
     then the same command again. Returns what the bucket held between the two."""
+    _need_s3(s3_server)
     folder = tmp_path_factory.mktemp("s3")
     prompts = folder / "three.jsonl"
     prompts.write_text("".join(json.dumps(p) + "\n" for p in PROMPTS[:3]))
@@ -716,6 +726,7 @@ def test_an_unsupported_url_is_refused_before_any_work(uri, message, tmp_path, m
 
 
 def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):
+    _need_s3(s3_server)
     import boto3
     import s3fs
     from moto import settings
