@@ -174,7 +174,7 @@ def test_ctrl_c_says_where_it_stopped_and_resume_finishes(reference, tmp_path):
     step, total = saved["step"], saved["total"]
     assert total == 12 and 2 <= step < 12
     assert line == (
-        f"interrupted at dynamic step {step}/12; continue from its last checkpoint with: "
+        f"error: interrupted at dynamic step {step}/12; continue from its last checkpoint with: "
         f"textmesh4d generate --resume {out}"
     )
     assert main(["generate", "--resume", str(out), "--quiet"]) == 0

@@ -484,8 +484,7 @@ def main(argv: list[str] | None = None) -> int:
             warnings.showwarning = _show_warning
             result = app(args=argv, standalone_mode=False)
     except TextMesh4DError as exc:
-        # a run stopped or interrupted (130) says where, which is not an error of the user's
-        message = f"{'' if exc.exit_code == 130 else 'error: '}{exc}"
+        message = f"error: {exc}"
         if isinstance(exc, StorageError) and "continue with" not in message:
             message += "; fix that and run the command again"
         print(message, file=sys.stderr)
