@@ -680,6 +680,9 @@ def test_a_batch_to_s3_resumes_after_sigkill_and_ends_with_every_run_in_the_buck
             (local / name).write_bytes(_get(f"runs/{e.job}/{name}"))
         _same_results(reference / e.run_dir, local)  # as if never interrupted
         assert not any(k.startswith(f"{e.job}/.") or "/.tmp" in k for k in now if e.job in k)
+    for e in entries:  # every scratch copy removed, the killed attempt's too (same folder)
+        digest = hashlib.sha256(f"{uri}/{e.job}".encode()).hexdigest()[:16]
+        assert not (Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}").exists()
     assert main(["batch", "--status", uri]) == 0
     assert (
         capsys.readouterr().out.strip().endswith("3 done, 0 failed, 0 running, 0 pending of 3 jobs")

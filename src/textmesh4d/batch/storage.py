@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import shutil
 import tempfile
@@ -240,10 +241,16 @@ def scratch_run(run_url: str) -> Iterator[tuple[Path, _CheckpointUploader]]:
 
     Downloads what the URL holds of the run (config, metrics, log, last checkpoint), uploads
     each new checkpoint while the block runs, and on leaving (success or failure) uploads the
-    run directory, then removes the scratch folder. Upload failures raise StorageError.
+    run directory, then removes the scratch folder (``TMP/textmesh4d-job-<hash of the URL>``,
+    so one job has one on a node). Upload failures raise StorageError.
     """
     store, rel = split_run_url(run_url)
-    scratch = Path(tempfile.mkdtemp(prefix="textmesh4d-job-"))
+    # one folder per run URL: a task killed with its worker leaves its copy behind, and the
+    # job's next attempt on this node replaces it instead of leaving another
+    digest = hashlib.sha256(run_url.encode()).hexdigest()[:16]
+    scratch = Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
     run_dir = scratch / rel
     try:
         for name in RUN_STATE_FILES:
