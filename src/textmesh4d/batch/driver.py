@@ -42,9 +42,8 @@ from textmesh4d.batch.manifest import (
     manifest_path,
     read_manifest,
     summarize_run,
-    write_manifest,
 )
-from textmesh4d.batch.storage import Store, local_path, open_store
+from textmesh4d.batch.storage import BatchView, local_path, open_store
 from textmesh4d.config import param, to_dict, validate
 from textmesh4d.errors import OutputExistsError, TextMesh4DError
 
@@ -332,41 +331,6 @@ def run_batch(
         return _run_batch(jobs, BatchView(store, view), config, progress, command)
     finally:
         shutil.rmtree(view, ignore_errors=True)
-
-
-class BatchView:
-    """The batch directory as the driver reads it: the local folder itself, or a local view
-    of a URL's manifest and each job's config.json and metrics.json (:meth:`pull`)."""
-
-    def __init__(self, store: Store, path: Path) -> None:
-        self.store, self.path = store, path
-        self._pulled = 0.0
-
-    def pull(self, names: list[str], *, every: float = 0.0) -> None:
-        """Download the runs' state files (remote only; at most once per ``every`` seconds)."""
-        if not self.store.remote or time.monotonic() - self._pulled < every:
-            return
-        self._pulled = time.monotonic()
-        for name in names:
-            for file in ("config.json", "metrics.json"):
-                if not self.store.get_file(f"{name}/{file}", self.path / name / file):
-                    (self.path / name / file).unlink(missing_ok=True)
-
-    def target(self, name: str) -> str:
-        """Where the task of job ``name`` runs: its folder, or its URL."""
-        return self.store.url(name) if self.store.remote else str(self.path / name)
-
-    def write_manifest(self, entries: list[ManifestEntry]) -> None:
-        write_manifest(self.path, entries)
-        if self.store.remote:
-            self.store.put_file(manifest_path(self.path), MANIFEST_NAME)
-
-    def forget(self, name: str) -> None:
-        """Remove what makes a run resumable or finished (``--force``)."""
-        for file in ("config.json", "metrics.json", "checkpoints/latest.pt"):
-            (self.path / name / file).unlink(missing_ok=True)
-            if self.store.remote:
-                self.store.rm(f"{name}/{file}")
 
 
 def _run_batch(jobs, view: BatchView, config: BatchConfig, progress, command):

@@ -29,6 +29,7 @@ import os
 import shutil
 import tempfile
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -199,6 +200,44 @@ def split_run_url(run_url: str) -> tuple[Store, str]:
     """``s3://b/batch/job`` → (the store of ``s3://b/batch``, ``job``)."""
     parent, name = run_url.rstrip("/").rsplit("/", 1)
     return open_store(parent), name
+
+
+class BatchView:
+    """The batch directory as the driver reads it: the local folder itself, or a local view
+    of a URL's manifest and each job's config.json and metrics.json (:meth:`pull`)."""
+
+    def __init__(self, store: Store, path: Path) -> None:
+        self.store, self.path = store, path
+        self._pulled = 0.0
+
+    def pull(self, names: list[str], *, every: float = 0.0) -> None:
+        """Download the runs' state files (remote only; at most once per ``every`` seconds)."""
+        if not self.store.remote or time.monotonic() - self._pulled < every:
+            return
+        self._pulled = time.monotonic()
+        for name in names:
+            for file in ("config.json", "metrics.json"):
+                if not self.store.get_file(f"{name}/{file}", self.path / name / file):
+                    (self.path / name / file).unlink(missing_ok=True)
+
+    def target(self, name: str) -> str:
+        """Where the task of job ``name`` runs: its folder, or its URL."""
+        return self.store.url(name) if self.store.remote else str(self.path / name)
+
+    def write_manifest(self, entries: list) -> None:
+        """Replace the manifest with ``entries`` (ManifestEntry): the view's, then the URL's."""
+        from textmesh4d.batch.manifest import MANIFEST_NAME, manifest_path, write_manifest
+
+        write_manifest(self.path, entries)
+        if self.store.remote:
+            self.store.put_file(manifest_path(self.path), MANIFEST_NAME)
+
+    def forget(self, name: str) -> None:
+        """Remove what makes a run resumable or finished (``--force``)."""
+        for file in ("config.json", "metrics.json", "checkpoints/latest.pt"):
+            (self.path / name / file).unlink(missing_ok=True)
+            if self.store.remote:
+                self.store.rm(f"{name}/{file}")
 
 
 class _CheckpointUploader(threading.Thread):
