@@ -11,9 +11,12 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import logging
 import os
+import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -36,7 +39,7 @@ from textmesh4d.batch.jobs import (
 from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table, summarize_run
 from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
 from textmesh4d.cli import main
-from textmesh4d.errors import ConfigError
+from textmesh4d.errors import ConfigError, StorageError
 from textmesh4d.export import read_sequence
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -253,14 +256,56 @@ def test_status_table_lists_every_job_and_counts_them():
 
 
 # --------------------------------------------------------------------------- on Ray
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
-def cluster():
-    """A local Ray cluster of 2 CPUs for this module; yields its address."""
+def s3_server():
+    """moto's S3 server on a free loopback port, its bucket ``test-bucket``, and the standard
+    AWS variables pointing at it (set before the cluster starts: Ray's workers inherit them)."""
+    try:  # the `dev` extra's; without them only the object-storage tests are skipped
+        import boto3
+        import moto.server as moto_server
+        import s3fs  # noqa: F401
+    except ImportError:
+        yield None
+        return
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
+    port = _free_port()
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {
+        "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        boto3.client("s3").create_bucket(Bucket="test-bucket")
+        yield env
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster(s3_server):
+    """A local Ray cluster of 2 CPUs and 2 GPUs that only Ray's scheduler sees (no device is
+    used: Ray reserves ``num_gpus`` and sets CUDA_VISIBLE_DEVICES) for this module; yields its
+    address. Its workers reach the module's S3 server through the AWS variables."""
     import ray
 
     temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths are limited
     ray.init(
         num_cpus=2,
+        num_gpus=2,
         include_dashboard=False,
         log_to_driver=False,
         configure_logging=False,  # Ray's handler would outlive pytest's captured stderr
@@ -283,7 +328,8 @@ def prompt_file(tmp_path_factory):
     return path
 
 
-def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
+def batch_args(prompts: Path, out: Path | str, address: str, gpus: str = "0") -> list[str]:
+    """The batch command; by default its jobs take none of the cluster's (declared) GPUs."""
     return [
         "batch",
         str(prompts),
@@ -294,16 +340,20 @@ def batch_args(prompts: Path, out: Path, address: str) -> list[str]:
         "--address",
         address,
         "--quiet",
+        "--gpus-per-job",
+        gpus,
         *SETS,
     ]
 
 
 @pytest.fixture(scope="module")
 def whole(cluster, prompt_file, tmp_path_factory):
-    """The four jobs run as one uninterrupted batch."""
+    """The four jobs run as one uninterrupted batch, one (declared) GPU and half a CPU each: the
+    GPUs decide how many run at once."""
     out = tmp_path_factory.mktemp("batch") / "whole"
     start = time.perf_counter()
-    assert main(batch_args(prompt_file, out, cluster)) == 0
+    args = [*batch_args(prompt_file, out, cluster, gpus="1"), "--cpus-per-job", "0.5"]
+    assert main(args) == 0
     return out, time.perf_counter() - start
 
 
@@ -356,7 +406,7 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
     # the same command again: every job is finished, nothing runs, nothing is rewritten
     before = {e.job: _files(out / e.run_dir) for e in entries}
     capsys.readouterr()
-    assert main(batch_args(prompt_file, out, cluster)) == 0
+    assert main([*batch_args(prompt_file, out, cluster, gpus="1"), "--cpus-per-job", "0.5"]) == 0
     assert "4 done, 0 failed of 4 jobs" in capsys.readouterr().out
     assert {e.job: _files(out / e.run_dir) for e in entries} == before
     assert main(["batch", "--status", str(out)]) == 0
@@ -517,3 +567,304 @@ def test_report_page_in_headless_chromium_shows_every_job_and_sorts(whole):
         finally:
             browser.close()
     assert problems == []
+
+
+# --------------------------------------------------------------------------- object storage
+BUCKET = "test-bucket"
+
+
+def _bucket(prefix: str) -> dict[str, tuple[str, object]]:
+    """Key (relative to ``prefix``) → (ETag, LastModified) of every object under it."""
+    import boto3
+
+    client = boto3.client("s3")
+    out = {}
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix):
+        for o in page.get("Contents", []):
+            out[o["Key"][len(prefix) + 1 :]] = (o["ETag"], o["LastModified"])
+    return out
+
+
+def _get(key: str) -> bytes | None:
+    import boto3
+
+    try:
+        return boto3.client("s3").get_object(Bucket=BUCKET, Key=key)["Body"].read()
+    except boto3.client("s3").exceptions.NoSuchKey:
+        return None
+
+
+def _s3_manifest(prefix: str) -> list[ManifestEntry]:
+    data = _get(f"{prefix}/manifest.jsonl")
+    lines = (data or b"").decode().splitlines()
+    return [ManifestEntry.from_dict(json.loads(line)) for line in lines if line.strip()]
+
+
+def _need_s3(server) -> None:
+    if server is None:
+        pytest.skip("needs s3fs and moto[server] (the dev extra)")
+
+
+@pytest.fixture(scope="module")
+def s3_batch(whole, cluster, s3_server, tmp_path_factory):
+    """Three jobs to s3://test-bucket/runs: the driver SIGKILLed once the first job is done,
+    then the same command again. Returns what the bucket held between the two."""
+    _need_s3(s3_server)
+    folder = tmp_path_factory.mktemp("s3")
+    prompts = folder / "three.jsonl"
+    prompts.write_text("".join(json.dumps(p) + "\n" for p in PROMPTS[:3]))
+    uri = f"s3://{BUCKET}/runs"
+    args = batch_args(prompts, uri, cluster)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "textmesh4d", *args],
+        env={**os.environ, "PYTHONPATH": str(SRC)},
+        cwd=folder,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    done: list[ManifestEntry] = []
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not done:
+        done = [e for e in _s3_manifest("runs") if e.status == "done"]
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert done, (proc.returncode, err.decode()[-3000:])
+    snapshot = None
+    for _ in range(100):  # until the killed driver's tasks have stopped uploading
+        now = _bucket("runs")
+        if now == snapshot:
+            break
+        snapshot = now
+        time.sleep(1.0)
+    interrupted = [
+        e.job
+        for e in _s3_manifest("runs")
+        if f"{e.job}/checkpoints/latest.pt" in snapshot
+        and not json.loads(_get(f"runs/{e.job}/metrics.json") or b"{}").get("finished")
+    ]
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        code = main(args)
+    finally:
+        os.chdir(cwd)
+    return uri, folder, code, snapshot, [e.job for e in done], interrupted
+
+
+@ON_RAY
+def test_a_batch_to_s3_resumes_after_sigkill_and_ends_with_every_run_in_the_bucket(
+    s3_batch, whole, tmp_path, capsys
+):
+    uri, folder, code, snapshot, done, interrupted = s3_batch
+    reference, _ = whole
+    assert code == 0
+    assert not (folder / "s3:").exists()  # nothing written to a local folder named after the URL
+    entries = _s3_manifest("runs")
+    assert [e.prompt for e in entries] == [p["prompt"] for p in PROMPTS[:3]]
+    assert [e.status for e in entries] == ["done"] * 3
+    assert {e.cuda_visible_devices for e in entries} == {""}  # --gpus-per-job 0 on a GPU cluster
+    assert interrupted, snapshot.keys()  # the long job was stopped with its checkpoint uploaded
+    now = _bucket("runs")
+    for job in done:  # finished before the kill: not one object rewritten
+        mine = {k: v for k, v in snapshot.items() if k.startswith(f"{job}/")}
+        assert mine and {k: now[k] for k in mine} == mine, job
+    for job in interrupted:
+        assert b"resuming at stage" in _get(f"runs/{job}/run.log")
+    for e in entries:
+        assert json.loads(_get(f"runs/{e.job}/metrics.json"))["finished"] is True
+        assert {"glb", "gif", "png"} <= set(e.exports)
+        local = tmp_path / e.job
+        local.mkdir()
+        for name in ("result.safetensors", "animation.glb"):
+            (local / name).write_bytes(_get(f"runs/{e.job}/{name}"))
+        _same_results(reference / e.run_dir, local)  # as if never interrupted
+        assert not any(k.startswith(f"{e.job}/.") or "/.tmp" in k for k in now if e.job in k)
+    for e in entries:  # every scratch copy removed, the killed attempt's too (same folder)
+        digest = hashlib.sha256(f"{uri}/{e.job}".encode()).hexdigest()[:16]
+        assert not (Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}").exists()
+    assert main(["batch", "--status", uri]) == 0
+    assert (
+        capsys.readouterr().out.strip().endswith("3 done, 0 failed, 0 running, 0 pending of 3 jobs")
+    )
+
+
+@ON_RAY
+def test_report_of_an_s3_batch_writes_the_page_into_the_bucket(s3_batch, capsys):
+    uri = s3_batch[0]
+    assert main(["report", uri]) == 0
+    assert f"wrote {uri}/report.html" in capsys.readouterr().out
+    page = _get("runs/report.html").decode()
+    assert page.count('<section class="entry"') == 3
+    for e in _s3_manifest("runs"):  # the previews the bucket holds, by their relative paths
+        assert f'src="{e.exports["gif"]}"' in page
+    rows = list(csv.DictReader(_get("runs/report.csv").decode().splitlines()))
+    assert [r["status"] for r in rows] == ["done"] * 3
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("uri", "message"),
+    [
+        ("nope://bucket/runs", "--out nope://bucket/runs: unknown storage scheme 'nope'"),
+        ("gs://bucket/runs", "--out gs://bucket/runs: Please install gcsfs"),
+    ],
+)
+def test_an_unsupported_url_is_refused_before_any_work(uri, message, tmp_path, monkeypatch, capsys):
+    if message.endswith("gcsfs"):
+        pytest.importorskip("fsspec")
+        if __import__("importlib").util.find_spec("gcsfs") is not None:
+            pytest.skip("gcsfs is installed: gs:// is supported here")
+    monkeypatch.chdir(tmp_path)
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
+    assert main(["batch", str(prompts), "--out", uri, "--preset", "cpu-tiny"]) == 2
+    assert message in _one_line_error(capsys)
+    assert list(tmp_path.iterdir()) == [prompts]  # no folder named after the URL
+
+
+def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):
+    _need_s3(s3_server)
+    import boto3
+    import s3fs
+    from moto import settings
+
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a cat\n")
+
+    def batch(uri: str) -> int:
+        s3fs.S3FileSystem.clear_instance_cache()  # it caches a client with the credentials
+        return main(["batch", str(prompts), "--out", uri, "--preset", "cpu-tiny", "--quiet"])
+
+    code = StorageError.exit_code
+    assert batch("s3://no-such-bucket/runs") == code
+    assert _one_line_error(capsys) == (
+        "error: cannot write s3://no-such-bucket/runs: the bucket does not exist; "
+        "fix that and run the command again"
+    )
+    # a user who may list and read the bucket but not write to it (moto checks IAM policies
+    # once its authentication is on)
+    iam = boto3.client("iam")
+    iam.create_user(UserName="reader")
+    read_only = {
+        "Version": "2012-10-17",
+        "Statement": [
+            {
+                "Effect": "Allow",
+                "Action": ["s3:ListBucket", "s3:GetObject"],
+                "Resource": [f"arn:aws:s3:::{BUCKET}", f"arn:aws:s3:::{BUCKET}/*"],
+            }
+        ],
+    }
+    iam.put_user_policy(UserName="reader", PolicyName="read", PolicyDocument=json.dumps(read_only))
+    key = iam.create_access_key(UserName="reader")["AccessKey"]
+    with monkeypatch.context() as m:
+        m.setattr(settings, "INITIAL_NO_AUTH_ACTION_COUNT", 0)
+        m.setenv("AWS_ACCESS_KEY_ID", key["AccessKeyId"])
+        m.setenv("AWS_SECRET_ACCESS_KEY", key["SecretAccessKey"])
+        assert batch(f"s3://{BUCKET}/denied") == code
+    assert _one_line_error(capsys) == (
+        f"error: cannot write s3://{BUCKET}/denied: no permission to write there; "
+        "fix that and run the command again"
+    )
+    with monkeypatch.context() as m:
+        for name in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+            m.delenv(name)
+        m.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+        m.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+        m.setenv("AWS_EC2_METADATA_DISABLED", "true")
+        assert batch(f"s3://{BUCKET}/anonymous") == code
+    assert "no credentials (set AWS_ACCESS_KEY_ID" in _one_line_error(capsys)
+    s3fs.S3FileSystem.clear_instance_cache()
+    assert not [k for k in _bucket("denied")] and not [k for k in _bucket("anonymous")]
+
+
+@ON_RAY
+def test_a_job_whose_run_directory_refuses_writes_fails_with_the_storage_line(
+    cluster, tmp_path, capsys
+):
+    # root ignores file modes: an immutable folder (chattr +i) refuses root's writes too
+    if shutil.which("chattr") is None:
+        pytest.skip("needs chattr(1)")
+    prompts = tmp_path / "p.jsonl"
+    prompts.write_text(json.dumps(PROMPTS[0]) + "\n")
+    out = tmp_path / "batch"
+    job = make_jobs(read_prompts(prompts), preset="cpu-tiny", overrides=tuple(TINY))[0]
+    (out / job.name).mkdir(parents=True)
+    if subprocess.run(["chattr", "+i", str(out / job.name)], capture_output=True).returncode:
+        pytest.skip("this file system does not take chattr +i")
+    try:
+        assert main([*batch_args(prompts, out, cluster), "--force"]) == 1
+    finally:
+        subprocess.run(["chattr", "-i", str(out / job.name)], check=True)
+    (entry,) = read_manifest(out)
+    assert entry.status == "failed"
+    assert entry.error == f"cannot write {out / job.name / 'config.json'}: permission denied"
+    assert f"failed {job.name}: {entry.error}" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- GPUs
+def _overlap(a: ManifestEntry, b: ManifestEntry) -> bool:
+    return a.started_at < b.ended_at and b.started_at < a.ended_at
+
+
+@ON_RAY
+def test_one_gpu_per_job_never_puts_two_running_jobs_on_one_id(whole, cluster):
+    import ray
+
+    out, _ = whole
+    entries = read_manifest(out)
+    ids = {e.cuda_visible_devices for e in entries}
+    assert ids <= {"0", "1"} and len(ids) == 2  # one declared GPU each, both GPUs used
+    node = ray.nodes()[0]
+    assert {(e.node, e.node_id) for e in entries} == {(node["NodeManagerAddress"], node["NodeID"])}
+    for i, a in enumerate(entries):
+        assert a.started_at < a.ended_at
+        for b in entries[i + 1 :]:
+            if a.cuda_visible_devices == b.cuda_visible_devices:
+                assert not _overlap(a, b), (a.job, b.job)
+    # two jobs did run at once (half a CPU each: the two GPUs were the limit)
+    assert sum(_overlap(a, b) for a in entries for b in entries if a is not b) >= 2
+
+
+@ON_RAY
+def test_half_a_gpu_per_job_runs_two_jobs_at_once_on_one_id(whole, prompt_file, cluster, tmp_path):
+    reference, _ = whole
+    out = tmp_path / "half"
+    args = [*batch_args(prompt_file, out, cluster, gpus="0.5"), "--cpus-per-job", "0.5"]
+    assert main(args) == 0
+    entries = read_manifest(out)
+    assert [e.status for e in entries] == ["done"] * 4
+    assert {e.cuda_visible_devices for e in entries} <= {"0", "1"}
+    shared = [
+        (a.job, b.job)
+        for i, a in enumerate(entries)
+        for b in entries[i + 1 :]
+        if a.cuda_visible_devices == b.cuda_visible_devices and _overlap(a, b)
+    ]
+    assert shared, [(e.cuda_visible_devices, e.started_at, e.ended_at) for e in entries]
+    for e in entries:
+        _same_results(reference / e.run_dir, out / e.run_dir)
+
+
+@pytest.mark.parametrize(
+    ("gpus", "message"),
+    [
+        (
+            "0.5",
+            "--gpus-per-job 0.5 shares a GPU, but preset paper has no measured peak GPU memory",
+        ),
+        ("1.5", "--gpus-per-job 1.5: give a whole number above 1"),
+    ],
+)
+def test_an_unmeasured_gpu_share_is_refused_in_one_line(gpus, message):
+    from textmesh4d.batch.gpus import GpuShareError, check_gpus
+
+    with pytest.raises(GpuShareError, match=re.escape(message)):
+        check_gpus(float(gpus), "paper")
+    check_gpus(0.5, "cpu-tiny")  # runs on the CPU: any share fits
