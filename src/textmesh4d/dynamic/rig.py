@@ -88,11 +88,15 @@ class RigDeformation(nn.Module):
 
     def forward(self) -> Tensor:
         """Frames (L,V,3): every vertex moved by its blend of the handles' rigid motions."""
-        rot = self.rotation_matrices()
+        return self.frames_of(self.rotations, self.translations)
+
+    def frames_of(self, rotations: Tensor, translations: Tensor) -> Tensor:
+        """Frames (W,V,3) of handle motions ``rotations (W,K,6)``, ``translations (W,K,3)``."""
+        rot = rotation_6d_to_matrix(rotations)
         # As a displacement from the rest: since Σ_k w_vk = 1,
         #   Σ_k w_vk (R (v − p) + p + t) = v + Σ_k w_vk ((R − I) v + t − (R − I) p),
         # which is LBS with the linear maps R − I; identity gives V_s bit for bit.
         eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
         turn = rot - eye
-        shift = self.translations - (turn @ self.pivots[..., None])[..., 0]
+        shift = translations - (turn @ self.pivots[..., None])[..., 0]
         return self.rest + linear_blend_skinning(self.rest, self.weights, turn, shift)

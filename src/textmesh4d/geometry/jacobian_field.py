@@ -112,14 +112,18 @@ class JacobianDeformationField(nn.Module):
         """R_i (L,3,3) from the 6D parameters."""
         return rotation_6d_to_matrix(self.rotations)
 
-    def rigid(self, points: Tensor) -> Tensor:
-        """Apply frame i's rigid motion to ``points[i]``: (L,V,3) → (L,V,3), about ``centre``."""
+    def rigid(
+        self, points: Tensor, rotations: Tensor | None = None, translations: Tensor | None = None
+    ) -> Tensor:
+        """Apply frame i's rigid motion to ``points[i]``: (L,V,3) → (L,V,3), about ``centre``.
+
+        ``rotations (W,6)`` and ``translations (W,3)`` replace the field's own (then
+        ``points`` is (W,V,3)): the motions of a subset of the frames.
+        """
+        rot = self.rotation_matrices() if rotations is None else rotation_6d_to_matrix(rotations)
+        shift = self.translations if translations is None else translations
         local = points - self.centre
-        return (
-            local @ self.rotation_matrices().transpose(1, 2)
-            + self.centre
-            + self.translations[:, None]
-        )
+        return local @ rot.transpose(1, 2) + self.centre + shift[:, None]
 
     def static_vertices(self) -> Tensor:
         """V_s = Poisson(J^s) (V,3)."""

@@ -9,7 +9,8 @@ weights (λ1..λ4) are applied by the stage that sums the losses, not here.
 - :func:`arap_energy` / :class:`ArapRegularizer` — the local semantic regularizer, the
   as-rigid-as-possible energy ``Σ_i Σ_j Σ_{k∈N(j)} w_jk ‖(v_j^i − v_k^i) − R_j (v_j^s − v_k^s)‖²``
   with cotangent weights of the canonical mesh and SVD-optimal rotations.
-- :func:`smoothness_loss` — first differences of Jacobians and rigid parameters in time.
+- :func:`smoothness_loss` / :func:`offset_smoothness_loss` — first differences in time of
+  Jacobians and rigid parameters, or of vertex offsets, along a chain of frames.
 - :func:`dof_loss` — squared displacement of surface samples from the rest surface.
 """
 
@@ -195,13 +196,18 @@ class ArapRegularizer:
         return arap_energy(frames, *self._on(frames))
 
 
-def smoothness_loss(jacobians: Tensor, translations: Tensor, rotations: Tensor) -> Tensor:
+def smoothness_loss(
+    jacobians: Tensor, translations: Tensor, rotations: Tensor, count: int | None = None
+) -> Tensor:
     """Temporal smoothness, scalar:
-    ``1/(L−1) Σ_i (‖Ĵ_i − Ĵ_{i+1}‖₁/|F| + ‖t_i − t_{i+1}‖₁ + ‖r_i − r_{i+1}‖₁)``.
+    ``1/n Σ_i (‖Ĵ_i − Ĵ_{i+1}‖₁/|F| + ‖t_i − t_{i+1}‖₁ + ‖r_i − r_{i+1}‖₁)``.
 
     ``jacobians: (L,F,3,3)``, ``translations: (L,3)``, ``rotations: (L,R)`` (the rotation
-    parameters, e.g. R = 6 for the 6D representation). ``‖·‖₁`` is the sum of absolute
-    entries. A single frame has nothing to compare: the loss is 0.
+    parameters, e.g. R = 6 for the 6D representation) of a chain of L frames, summed over
+    its L−1 consecutive pairs. ``‖·‖₁`` is the sum of absolute entries. ``n = count``, by
+    default L−1 (the mean over the pairs); a window's chain of a longer clip passes the
+    clip's pair count, and a loop's chain repeats its first frame at the end (the pair
+    L−1 → 0). A single frame has nothing to compare: the loss is 0.
     """
     _require(
         jacobians.ndim == 4 and jacobians.shape[-2:] == (3, 3),
@@ -221,7 +227,21 @@ def smoothness_loss(jacobians: Tensor, translations: Tensor, rotations: Tensor) 
     jacobian_term = (jacobians[1:] - jacobians[:-1]).abs().sum() / num_faces
     translation_term = (translations[1:] - translations[:-1]).abs().sum()
     rotation_term = (rotations[1:] - rotations[:-1]).abs().sum()
-    return (jacobian_term + translation_term + rotation_term) / (num_frames - 1)
+    return (jacobian_term + translation_term + rotation_term) / (
+        num_frames - 1 if count is None else count
+    )
+
+
+def offset_smoothness_loss(offsets: Tensor, count: int | None = None) -> Tensor:
+    """``1/n Σ_i ‖O_i − O_{i+1}‖₁ / |V|`` of per-vertex offsets ``(L,V,3)`` of a chain of frames.
+
+    ``n = count``, by default L−1 (see :func:`smoothness_loss`); 0 for one frame.
+    """
+    _require(offsets.ndim == 3, f"offsets must be (L,V,3), got {tuple(offsets.shape)}")
+    if offsets.shape[0] < 2:
+        return offsets.new_zeros(())
+    pairs = offsets.shape[0] - 1 if count is None else count
+    return (offsets[1:] - offsets[:-1]).abs().sum() / (offsets.shape[1] * pairs)
 
 
 def dof_loss(
