@@ -40,12 +40,26 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from textmesh4d.config import param
+from textmesh4d.dynamic.deformations import (
+    Deformation,
+    LossTerm,
+    VertexDeformation,
+    build_deformation,
+)
+from textmesh4d.dynamic.deformations.base import per_frame_optimizer_state
 from textmesh4d.dynamic.rig import RigDeformation
+from textmesh4d.dynamic.windows import (
+    Window,
+    WindowSampler,
+    WindowStarts,
+    check_window,
+    resolve_window,
+)
 from textmesh4d.errors import ConfigError
 from textmesh4d.geometry.jacobian_field import JacobianDeformationField
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.geometry.poisson import PoissonSolver
-from textmesh4d.geometry.regularizers import ArapRegularizer, dof_loss, gsr_loss, smoothness_loss
+from textmesh4d.geometry.regularizers import ArapRegularizer, dof_loss
 from textmesh4d.geometry.sampling import sample_surface
 from textmesh4d.guidance.base import Guidance, GuidanceInput, GuidanceOutput
 from textmesh4d.render import Cameras, RenderBuffers, render
@@ -62,12 +76,22 @@ class DynamicStageConfig:
 
     num_frames: int = param(12, ge=1)
     """Number of frames L of the animation."""
+    window: int | None = param(None, ge=0)
+    """Frames W each step deforms, renders and scores (a window of consecutive frames).
+    None: the guidance's native frame count (``native_frames``; ZeroScope: 24), or L if
+    that is smaller, or L for a guidance without one; 0: all L. At most L."""
+    window_starts: WindowStarts = "random"
+    """How each step's window start is drawn: ``random`` (shuffled epochs over every
+    start) or ``stride`` (starts W−1 apart) (:mod:`textmesh4d.dynamic.windows`)."""
+    loop: bool = False
+    """The animation is a cycle: windows wrap mod L (the guidance sees frame L−1 → 0 as
+    any other pair) and the smoothness couples frame L−1 with frame 0. Needs L ≥ 3."""
     resolution: int = param(64, ge=8)
     """Render size (square, pixels) of every training view."""
     steps: int = param(300, ge=0)
     """Optimization steps."""
     views_per_step: int = param(2, ge=1)
-    """Cameras B rendered per step (each renders all L frames)."""
+    """Cameras B rendered per step (each renders the W frames of the step's window)."""
     elevation_range: tuple[float, float] = (0.0, 30.0)
     """Elevation range (degrees) of sampled orbit cameras (when the guidance proposes none)."""
     azimuth_range: tuple[float, float] = (-180.0, 180.0)
@@ -134,18 +158,7 @@ class DynamicStageConfig:
                 raise ConfigError(f"{name}=({lo}, {hi}) is empty (low above high)")
         if self.distance_range[0] <= 0:
             raise ConfigError(f"distance_range must be positive, got {self.distance_range}")
-
-
-@dataclass
-class LossTerm:
-    """One term of the stage's loss: ``weight · value`` enters the total."""
-
-    name: str
-    """Its name in :attr:`DynamicResult.history` (one of :data:`LOSS_TERMS`)."""
-    value: Tensor
-    """The unweighted scalar."""
-    weight: float
-    """Its weight (1 for the guidance, λ1..λ4 for the regularizers)."""
+        check_window(self.window or None, self.num_frames, self.loop)
 
 
 @dataclass
@@ -176,7 +189,8 @@ class DynamicStage:
     Args:
         mesh: the canonical mesh (vertices V_s, faces, UVs + texture or vertex colors).
         guidance: any :class:`~textmesh4d.guidance.base.Guidance`; a video guidance gets
-            all L frames per camera, an image guidance gets them as L = 1 videos.
+            the W frames of each step's window per camera, an image guidance gets them as
+            W videos of one frame.
         config: stage settings.
         static_offsets: (F,3,3) canonical Jacobian offsets ΔJ_s from the static stage
             (frozen here); zeros (J^s = I on V_s) when None.
@@ -194,74 +208,22 @@ class DynamicStage:
         self.guidance = guidance
         self.config = config or DynamicStageConfig()
         cfg = self.config
-        device = mesh.vertices.device
+        cfg.check()
+        self.window_size = resolve_window(
+            cfg.window, cfg.num_frames, getattr(guidance, "native_frames", None)
+        )
+        """W, the frames of each step's window."""
+        # its own generator: windows do not shift the camera and sample draws
+        self.sampler = WindowSampler(
+            cfg.num_frames, self.window_size, cfg.loop, cfg.window_starts, cfg.seed
+        )
         # drawn on the CPU: the same seed gives the same cameras and samples on every device
         self.generator = torch.Generator().manual_seed(cfg.seed)
         # each step's images go into the memory of the last step's (CPU; no fresh pages)
         self.render_buffers = RenderBuffers()
-        self.solver: PoissonSolver | None = None
-        self.field: JacobianDeformationField | None = None
-        self.vertex_offsets: Tensor | None = None
-        self.rig: RigDeformation | None = None
-        if cfg.deformation == "jacobian":
-            self.solver = PoissonSolver(mesh.vertices, mesh.faces)
-            self.field = JacobianDeformationField(
-                mesh.vertices, mesh.faces, cfg.num_frames, solver=self.solver
-            )
-            self.field.to(device)
-            if static_offsets is not None:
-                with torch.no_grad():
-                    self.field.static_offsets.copy_(static_offsets.to(self.field.static_offsets))
-            self.field.static_offsets.requires_grad_(False)
-            groups = [
-                {"params": [self.field.frame_offsets], "lr": cfg.lr_jacobians, "name": "jacobians"},
-                {"params": [self.field.rotations], "lr": cfg.lr_rotations, "name": "rotations"},
-                {
-                    "params": [self.field.translations],
-                    "lr": cfg.lr_translations,
-                    "name": "translations",
-                },
-            ]
-            with torch.no_grad():
-                self.canonical = self.field.static_vertices().detach()
-        else:
-            self.canonical = mesh.vertices.detach().clone()
-            if static_offsets is not None:
-                eye = torch.eye(3, dtype=mesh.vertices.dtype, device=device)
-                solver = PoissonSolver(mesh.vertices, mesh.faces)
-                self.canonical = solver.solve(eye + static_offsets.to(mesh.vertices)).detach()
-        if cfg.deformation == "rig":
-            self.rig = RigDeformation(
-                self.canonical,
-                mesh.faces,
-                cfg.num_frames,
-                cfg.rig_handles,
-                falloff=cfg.rig_falloff,
-                max_influences=cfg.rig_influences,
-            )
-            groups = [
-                {"params": [self.rig.rotations], "lr": cfg.lr_rotations, "name": "rotations"},
-                {
-                    "params": [self.rig.translations],
-                    "lr": cfg.lr_translations,
-                    "name": "translations",
-                },
-            ]
-        elif cfg.deformation == "vertex":
-            self.vertex_offsets = torch.zeros(
-                cfg.num_frames,
-                *mesh.vertices.shape,
-                dtype=mesh.vertices.dtype,
-                device=device,
-                requires_grad=True,
-            )
-            groups = [
-                {
-                    "params": [self.vertex_offsets],
-                    "lr": cfg.lr_vertex_offsets,
-                    "name": "vertex_offsets",
-                }
-            ]
+        self.deformation: Deformation = build_deformation(mesh, cfg, static_offsets)
+        self.canonical = self.deformation.canonical
+        groups = self.deformation.param_groups()
         extra = list(guidance.parameters())
         self.parameters: list[Tensor] = [p for g in groups for p in g["params"]] + extra
         if extra:
@@ -277,68 +239,79 @@ class DynamicStage:
             else None
         )
 
+    # ------------------------------------------------------------------ the deformation's parts
+    @property
+    def field(self) -> JacobianDeformationField | None:
+        """The Jacobian deformation field (``deformation="jacobian"``), else None."""
+        return getattr(self.deformation, "field", None)
+
+    @property
+    def solver(self) -> PoissonSolver | None:
+        """The Poisson solver of the canonical mesh (``deformation="jacobian"``), else None."""
+        return getattr(self.deformation, "solver", None)
+
+    @property
+    def vertex_offsets(self) -> Tensor | None:
+        """(L,V,3) the current offsets (``deformation="vertex"``), else None."""
+        return self.deformation.offsets if isinstance(self.deformation, VertexDeformation) else None
+
+    @property
+    def rig(self) -> RigDeformation | None:
+        """The rig (``deformation="rig"``), else None."""
+        return getattr(self.deformation, "rig", None)
+
     # ------------------------------------------------------------------ one step
-    def frames(self) -> Tensor:
-        """Current frames (L,V,3), differentiable w.r.t. the parameters."""
-        if self.field is not None:
-            _, frames = self.field()
-            return frames
-        if self.rig is not None:
-            return self.rig()
-        return self.canonical + self.vertex_offsets
+    def frames(self, indices: Tensor | None = None) -> Tensor:
+        """Current frames (W,V,3) of ``indices`` (all L when None), differentiable."""
+        return self.deformation.frames(indices)
 
     def losses(self, step: int) -> tuple[list[LossTerm], dict[str, float]]:
-        """The loss terms of ``step`` (those switched on) with their weights, and the guidance's logs."""
+        """The loss terms of ``step``'s window (those switched on) with their weights, and the guidance's logs.
+
+        Draws the step's window from the sampler. Every term is the window's share of the
+        whole clip's objective (module docstring).
+        """
         cfg = self.config
-        frames = self.frames()
-        guided = self._guidance_loss(frames, step)
+        window = self.sampler.next()
+        frames = self.frames(window.frames)
+        guided = self._guidance_loss(frames, step, window)
         terms = [LossTerm("guidance", guided.loss, 1.0)]
-        if self.field is not None:
-            jacobians = self.field.frame_jacobians()
-            if cfg.use_gsr:
-                gsr = gsr_loss(jacobians, self.field.static_jacobians())
-                terms.append(LossTerm("gsr", gsr, cfg.lambda_gsr))
-            if cfg.use_smooth:
-                jdf = self.field
-                smooth = smoothness_loss(jacobians, jdf.translations, jdf.rotations)
-                terms.append(LossTerm("smooth", smooth, cfg.lambda_smooth))
-        elif cfg.use_smooth:
-            offsets = self.vertex_offsets if self.rig is None else frames - self.canonical
-            terms.append(LossTerm("smooth", _offset_smoothness(offsets), cfg.lambda_smooth))
+        terms += self.deformation.extra_terms(window, frames)
+        if cfg.use_smooth:
+            smooth = self.deformation.smoothness(window, frames)
+            terms.append(LossTerm("smooth", smooth, cfg.lambda_smooth))
         if self.arap is not None:
             terms.append(LossTerm("lsr", self.arap(frames), cfg.lambda_lsr))
         if self.dof_samples is not None:
             dof = dof_loss(frames, self.canonical, self.mesh.faces, *self.dof_samples)
+            if window.size != window.num_frames:
+                dof = dof * (window.size / window.num_frames)  # a mean over all L frames
             terms.append(LossTerm("dof", dof, cfg.lambda_dof))
         return terms, guided.logs
 
     def state_dict(self) -> dict:
-        """The stage's trainable state: deformation parameters, optimizer, random generator.
+        """The stage's trainable state: deformation parameters, optimizer, random generator, windows.
 
         With :meth:`load_state_dict` on a stage built the same way, the following steps
         repeat an uninterrupted run exactly (on the CPU, with a fixed thread count).
         """
         return {
-            "field": self.field.state_dict() if self.field is not None else None,
-            "vertex_offsets": (
-                self.vertex_offsets.detach().clone() if self.vertex_offsets is not None else None
-            ),
-            "rig": self.rig.state_dict() if self.rig is not None else None,
+            **self.deformation.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
+            "window": self.sampler.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` returned."""
-        with torch.no_grad():
-            if self.field is not None:
-                self.field.load_state_dict(state["field"])
-            if self.vertex_offsets is not None:
-                self.vertex_offsets.copy_(state["vertex_offsets"])
-            if self.rig is not None:
-                self.rig.load_state_dict(state["rig"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        """Restore what :meth:`state_dict` returned (also a state saved before windows:
+        its optimizer state is split per frame, and the windows start afresh)."""
+        self.deformation.load_state_dict(state)
+        self.optimizer.load_state_dict(
+            per_frame_optimizer_state(state["optimizer"], self.optimizer)
+        )
         self.generator.set_state(state["generator"])
+        if "window" in state:
+            self.sampler.load_state_dict(state["window"])
 
     def step(self, step: int) -> dict[str, float]:
         """One optimization step; returns the logged values (``skipped`` 1.0 when skipped)."""
@@ -352,6 +325,7 @@ class DynamicStage:
                 p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.parameters
             )
         if finite:
+            # frames outside the window have no gradient: Adam leaves them and their moments
             self.optimizer.step()
             self.scheduler.step()
         else:
@@ -415,12 +389,12 @@ class DynamicStage:
         )
         return cams, None
 
-    def _guidance_loss(self, frames: Tensor, step: int) -> GuidanceOutput:
-        """Render ``frames (L,V,3)`` from this step's cameras and score them."""
+    def _guidance_loss(self, frames: Tensor, step: int, window: Window) -> GuidanceOutput:
+        """Render the window's ``frames (W,V,3)`` from this step's cameras and score them."""
         cfg = self.config
         cameras, view_ids = self._cameras(step)
         b, (length, v, _) = len(cameras), frames.shape
-        # camera k renders frames 0..L-1 as images k·L .. k·L+L-1
+        # camera k renders the window's frames 0..W-1 as images k·W .. k·W+W-1
         batch = frames.unsqueeze(0).expand(b, length, v, 3).reshape(b * length, v, 3)
         mesh = self.mesh
         out = render(
@@ -439,18 +413,15 @@ class DynamicStage:
         h, w = out.rgb.shape[1:3]
         rgb = out.rgb.reshape(b, length, h, w, 3)
         alpha = out.alpha.reshape(b, length, h, w, 1)
+        frame_ids = window.frames
         if self.guidance.modality == "image":
             # an image guidance scores each frame as its own L = 1 video
             rgb, alpha = rgb.reshape(b * length, 1, h, w, 3), alpha.reshape(b * length, 1, h, w, 1)
             cameras = cameras.repeat_interleave(length)
             view_ids = None if view_ids is None else view_ids.repeat_interleave(length)
+            frame_ids = None
         return self.guidance(
-            GuidanceInput(rgb, cameras, step, cfg.steps, alpha=alpha, view_ids=view_ids)
+            GuidanceInput(
+                rgb, cameras, step, cfg.steps, alpha=alpha, view_ids=view_ids, frame_ids=frame_ids
+            )
         )
-
-
-def _offset_smoothness(offsets: Tensor) -> Tensor:
-    """``1/(L−1) Σ_i ‖O_i − O_{i+1}‖₁ / |V|`` of per-vertex offsets (L,V,3); 0 for one frame."""
-    if offsets.shape[0] < 2:
-        return offsets.new_zeros(())
-    return (offsets[1:] - offsets[:-1]).abs().sum() / (offsets.shape[1] * (offsets.shape[0] - 1))

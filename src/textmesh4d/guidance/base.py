@@ -73,6 +73,9 @@ class Guidance(abc.ABC):
     modality: str = "image"
     #: True when the guidance's model weights are random (tiny test priors): runs say so.
     uses_random_weights: bool = False
+    #: Frames of the clips a video model was trained on (the dynamic stage's default
+    #: window); None for guidances without one (images, reference videos of any length).
+    native_frames: int | None = None
 
     def propose_cameras(
         self, step: int, batch: int, generator: torch.Generator | None = None

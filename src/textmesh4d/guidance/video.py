@@ -58,6 +58,9 @@ class VideoSDSConfig:
     """Negative prompt; view suffixes off (the motion prompt is used as given)."""
     vae: VaeEncodeConfig = param(default_factory=lambda: VaeEncodeConfig(chunk_size=1))
     """VAE encoding: one frame per call by default; ``frames_with_grad`` for less memory."""
+    native_frames: int = param(24, ge=2)
+    """Frames of the clips the model was trained on, the dynamic stage's default window
+    (ZeroScope v2 576w: 24; ModelScope: 16)."""
     seed: int | None = 0
     """Seed of the guidance's timestep and noise draws; None: torch's global RNG."""
 
@@ -77,6 +80,10 @@ class VideoSDS(LatentScoreDistillation):
             prompt, config.prompt, components.tokenizer, components.text_encoder
         )
         components.text_encoder = None
+
+    @property
+    def native_frames(self) -> int:
+        return self.config.native_frames
 
     def on_device_change(self, device: torch.device) -> None:
         self.prompts = self.prompts.to(device)
