@@ -434,3 +434,42 @@ def _surface_samples(vertices: Tensor, faces: Tensor, cfg: MetricsConfig) -> Ten
     generator = torch.Generator(device=vertices.device).manual_seed(cfg.seed)
     face_index, barycentric = sample_surface(vertices, faces, cfg.num_samples, generator)
     return interpolate_points(vertices, faces, face_index, barycentric)
+
+
+def loop_closure(frames: Tensor) -> dict[str, float | None]:
+    """How seamlessly ``frames: (L,V,3)`` (L ≥ 3) loop: the wrap step L−1 → 0 against the others.
+
+    With ``u_i = V_{i+1} − V_i`` (i = 0..L−2) and the wrap step ``u_w = V_0 − V_{L−1}``:
+
+    - ``wrap_displacement``: mean over vertices of ‖u_w‖; ``median_displacement``: the
+      median over i of the mean ‖u_i‖; ``displacement_ratio`` their quotient (1 for a
+      seamless loop of even speed; a clip that does not loop shows its jump back here);
+    - ``wrap_velocity_change``: the mean over the two frames at the seam of the mean
+      ‖Δu‖ (‖u_w − u_{L−2}‖ at frame L−1, ‖u_0 − u_w‖ at frame 0);
+      ``median_velocity_change``: the median over interior frames of the mean
+      ‖u_i − u_{i−1}‖; ``velocity_ratio`` their quotient.
+
+    A ratio is None when its median is 0 (below 1e-12 of the displacements: no motion
+    between those frames). Float64.
+    """
+    if frames.ndim != 3 or frames.shape[-1] != 3 or frames.shape[0] < 3:
+        raise MeshError(f"loop closure needs frames (L,V,3) with L ≥ 3, got {tuple(frames.shape)}")
+    x = frames.detach().to(torch.float64)
+    steps = x[1:] - x[:-1]  # (L-1,V,3)
+    wrap = x[0] - x[-1]  # (V,3)
+    norm = lambda d: float(d.norm(dim=-1).mean())  # noqa: E731
+    displacement = [norm(d) for d in steps]
+    change = [norm(steps[i] - steps[i - 1]) for i in range(1, steps.shape[0])]
+    wrap_change = 0.5 * (norm(wrap - steps[-1]) + norm(steps[0] - wrap))
+    out: dict[str, float | None] = {
+        "wrap_displacement": norm(wrap),
+        "median_displacement": float(np.median(displacement)),
+        "wrap_velocity_change": wrap_change,
+        "median_velocity_change": float(np.median(change)),
+    }
+    # a median below round-off of the motion's size counts as no motion
+    tiny = 1e-12 * max(out["median_displacement"], out["wrap_displacement"])
+    ratio = lambda a, b: a / b if b > tiny else None  # noqa: E731
+    out["displacement_ratio"] = ratio(out["wrap_displacement"], out["median_displacement"])
+    out["velocity_ratio"] = ratio(out["wrap_velocity_change"], out["median_velocity_change"])
+    return out
