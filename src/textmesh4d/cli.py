@@ -164,6 +164,26 @@ ThreadsOption = Annotated[
 ]
 QuietOption = Annotated[bool, typer.Option("--quiet", help="No progress bar.")]
 
+# Clip options of demo, fit, generate and animate (textmesh4d.dynamic.options).
+WindowOption = Annotated[
+    int | None,
+    typer.Option(
+        "--window",
+        help="Frames W each step scores (default: the prior's native count, or L if smaller; "
+        "0: all frames).",
+    ),
+]
+LoopOption = Annotated[
+    bool, typer.Option("--loop", help="The animation is a seamless cycle (frame L-1 leads to 0).")
+]
+SecondsOption = Annotated[
+    float | None,
+    typer.Option("--seconds", help="Clip length in seconds: L = round(seconds x fps) frames."),
+]
+FpsOption = Annotated[
+    float | None, typer.Option("--fps", help="Frames per second of --seconds and the exports (24).")
+]
+
 
 def _dynamic_overrides(cfg, steps, frames, resolution, seed, overrides):
     """``cfg`` (DemoConfig or FitConfig) with the command's options and ``--set`` overrides applied."""
@@ -215,14 +235,23 @@ def demo(
     ] = None,
     threads: ThreadsOption = None,
     quiet: QuietOption = False,
+    window: WindowOption = None,
+    loop: LoopOption = False,
+    seconds: SecondsOption = None,
+    fps: FpsOption = None,
 ) -> None:
     """Fit a built-in scene's motion (a waving flag by default) from its rendered views, on the CPU."""
     from textmesh4d.demo import DemoConfig, run_demo, viewing_hint
+    from textmesh4d.dynamic.options import clip_overrides
     from textmesh4d.rundir import default_run_path
 
     _set_threads(threads)
+    clip = clip_overrides(
+        "stage", "export", window=window, loop=loop, seconds=seconds, fps=fps,
+        frames_given=frames is not None,
+    )  # fmt: skip
     cfg = _dynamic_overrides(
-        DemoConfig(), steps, frames, resolution, seed, [f"scene={scene}", *(overrides or [])]
+        DemoConfig(), steps, frames, resolution, seed, [f"scene={scene}", *clip, *(overrides or [])]
     )
     out = out or default_run_path("demo")
     job = run_demo(cfg, out, force=force, progress=not quiet)
@@ -255,15 +284,27 @@ def fit(
     ] = None,
     threads: ThreadsOption = None,
     quiet: QuietOption = False,
+    window: WindowOption = None,
+    loop: LoopOption = False,
+    seconds: SecondsOption = None,
+    fps: FpsOption = None,
 ) -> None:
     """Fit the motion of MESH to reference videos with known cameras (REFERENCE_DIR)."""
     from textmesh4d.demo import FitConfig, run_fit, viewing_hint
+    from textmesh4d.dynamic.options import DEFAULT_FPS, clip_overrides, frames_for_seconds
     from textmesh4d.rundir import default_run_path
 
     _set_threads(threads)
-    cfg = _dynamic_overrides(FitConfig(), steps, None, resolution, seed, overrides)
+    clip = clip_overrides("stage", "export", window=window, loop=loop, seconds=seconds, fps=fps)
+    cfg = _dynamic_overrides(
+        FitConfig(), steps, None, resolution, seed, [*clip, *(overrides or [])]
+    )
+    # the reference folder fixes L: --seconds must agree with it
+    expected = None if seconds is None else frames_for_seconds(seconds, fps or DEFAULT_FPS)
     out = out or default_run_path("fit")
-    job = run_fit(mesh, reference_dir, cfg, out, force=force, progress=not quiet)
+    job = run_fit(
+        mesh, reference_dir, cfg, out, force=force, progress=not quiet, expected_frames=expected
+    )
     typer.echo(viewing_hint(job))
 
 
@@ -431,9 +472,16 @@ def generate(
     force: Annotated[bool, _FORCE] = False,
     resume: Annotated[Path | None, _RESUME] = None,
     quiet: Annotated[bool, _QUIET] = False,
+    window: WindowOption = None,
+    loop: LoopOption = False,
+    seconds: SecondsOption = None,
+    fps: FpsOption = None,
 ) -> None:
     """Text → animated textured mesh: static stage, dynamic stage, exports, in one run directory."""
-    _run_pipeline(prompt, from_mesh, out, preset, seed, frames, overrides, force, resume, quiet)
+    overrides = _pipeline_clip(window, loop, seconds, fps, frames, resume) + (overrides or [])
+    _run_pipeline(
+        prompt, from_mesh, out, preset, seed, frames, overrides or None, force, resume, quiet
+    )
 
 
 @app.command("animate")
@@ -450,13 +498,28 @@ def animate(
     force: Annotated[bool, _FORCE] = False,
     resume: Annotated[Path | None, _RESUME] = None,
     quiet: Annotated[bool, _QUIET] = False,
+    window: WindowOption = None,
+    loop: LoopOption = False,
+    seconds: SecondsOption = None,
+    fps: FpsOption = None,
 ) -> None:
     """Animate your own mesh with video score distillation (its texture, else vertex colors, else gray)."""
     if resume is None and (mesh is None or not prompt):
         from textmesh4d.errors import ConfigError
 
         raise ConfigError('usage: textmesh4d animate MESH "prompt" (or --resume RUN_DIR)')
-    _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet)
+    overrides = _pipeline_clip(window, loop, seconds, fps, frames, resume) + (overrides or [])
+    _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides or None, force, resume, quiet)
+
+
+def _pipeline_clip(window, loop, seconds, fps, frames, resume) -> list[str]:
+    """The clip options of generate/animate as ``dynamic.*``/``export.fps`` overrides."""
+    from textmesh4d.dynamic.options import clip_overrides
+
+    return clip_overrides(
+        "dynamic", "export", window=window, loop=loop, seconds=seconds, fps=fps,
+        frames_given=frames is not None, resume=resume is not None,
+    )  # fmt: skip
 
 
 # --- app (the local web page; Gradio is imported only when it runs) ---

@@ -40,7 +40,7 @@ from textmesh4d.dynamic.scenes import SceneName, load_scene
 from textmesh4d.dynamic.stage import DynamicResult, DynamicStage, DynamicStageConfig
 from textmesh4d.errors import ReferenceDataError
 from textmesh4d.geometry.mesh import Mesh, Normalization, load_mesh, save_obj
-from textmesh4d.geometry.metrics import MetricsConfig, sequence_metrics
+from textmesh4d.geometry.metrics import MetricsConfig, loop_closure, sequence_metrics
 from textmesh4d.guidance.reference import ReferenceGuidance, ReferenceGuidanceConfig
 from textmesh4d.render.camera import Cameras
 from textmesh4d.rundir import RunDirectory
@@ -143,7 +143,7 @@ def run_demo(
         save_obj(mesh, run.path_for("canonical.obj"), force=force)
         stage_cfg = dataclasses.replace(cfg, background=config.guidance.background)
         result = DynamicStage(mesh, guidance, stage_cfg).run(progress=progress)
-        outputs = _export(run, mesh, result.frames, config.export, force, progress)
+        outputs = _export(run, mesh, result.frames, config.export, force, progress, cfg.loop)
         metrics_cfg = MetricsConfig(num_samples=config.metric_samples)
         fitted = sequence_metrics(
             result.frames, mesh.vertices, mesh.faces, scene.gt_frames, config=metrics_cfg
@@ -162,6 +162,7 @@ def run_demo(
             "static_chamfer_mean": still["chamfer_mean"],
             "static_vertex_error_mean": still["vertex_error_mean"],
             "geometry": fitted,
+            **_loop_figures(result.frames, scene.gt_frames),
             "outputs": {k: str(v.relative_to(run.path)) for k, v in outputs.items()},
         }
         run.write_metrics(metrics)
@@ -182,8 +183,13 @@ def run_fit(
     *,
     force: bool = False,
     progress: bool = True,
+    expected_frames: int | None = None,
 ) -> JobResult:
-    """Fit ``mesh_path``'s motion to the reference folder ``reference_dir`` into run directory ``out``."""
+    """Fit ``mesh_path``'s motion to the reference folder ``reference_dir`` into run directory ``out``.
+
+    ``expected_frames``: the frame count the caller asked for (``--seconds``); a
+    ReferenceDataError when the folder holds another.
+    """
     start = time.perf_counter()
     mesh = load_mesh(mesh_path, normalize=True)
     guidance = ReferenceGuidance.from_folder(reference_dir, config.guidance)
@@ -194,9 +200,15 @@ def run_fit(
         guidance.config,
     )
     _check_visible(mesh, guidance.cameras)
+    if expected_frames is not None and expected_frames != guidance.num_frames:
+        raise ReferenceDataError(
+            f"the reference folder holds {guidance.num_frames} frames, not the {expected_frames} "
+            "asked for (--seconds x --fps)"
+        )
     stage_cfg = dataclasses.replace(
         config.stage, num_frames=guidance.num_frames, background=config.guidance.background
     )
+    stage_cfg.check()  # the window and loop against the folder's frame count, before any work
     run = RunDirectory(out, force=force)
     run.save_config(dataclasses.replace(config, stage=stage_cfg))
     with run.logging():
@@ -208,7 +220,7 @@ def run_fit(
             guidance.num_frames,
         )
         result = DynamicStage(mesh, guidance, stage_cfg).run(progress=progress)
-        outputs = _export(run, mesh, result.frames, config.export, force, progress)
+        outputs = _export(run, mesh, result.frames, config.export, force, progress, stage_cfg.loop)
         metrics_cfg = MetricsConfig(num_samples=config.metric_samples)
         geometry = sequence_metrics(result.frames, mesh.vertices, mesh.faces, config=metrics_cfg)
         metrics = {
@@ -217,6 +229,7 @@ def run_fit(
             "reference": str(reference_dir),
             **_summary(result, time.perf_counter() - start, stage_cfg, guidance),
             "geometry": geometry,
+            **_loop_figures(result.frames),
             "outputs": {k: str(v.relative_to(run.path)) for k, v in outputs.items()},
         }
         run.write_metrics(metrics)
@@ -254,6 +267,8 @@ def _summary(
         "steps": cfg.steps,
         "skipped_steps": result.skipped_steps,
         "num_frames": cfg.num_frames,
+        "window": result.window,
+        "loop": cfg.loop,
         "resolution": cfg.resolution,
         "views_per_step": cfg.views_per_step,
         "deformation": cfg.deformation,
@@ -271,6 +286,7 @@ def _export(
     settings: ExportSettings,
     force: bool,
     progress: bool = True,
+    loop: bool = False,
 ) -> dict[str, Path]:
     """Write the animation (and previews); OBJ frames alone when the exporters cannot load."""
     try:
@@ -279,7 +295,7 @@ def _export(
     except ImportError as exc:  # a broken optional dependency (e.g. usd-core) must not lose the fit
         warnings.warn(f"exporters unavailable ({exc}); writing OBJ frames only", stacklevel=2)
         return {"obj": _write_obj_frames(run, mesh, frames, force)}
-    sequence = MeshSequence(mesh, frames, fps=settings.fps)
+    sequence = MeshSequence(mesh, frames, fps=settings.fps, loop=loop)
     preview = PreviewConfig(resolution=settings.preview_resolution, progress=progress)
     assets = [f for f in settings.formats if f in ("glb", "usd", "obj", "png", *RIG_FORMATS)]
     videos = [f for f in settings.formats if f in ("mp4", "gif")]
@@ -290,7 +306,7 @@ def _export(
         if videos:
             # the preview plays the loop several times while the camera turns once
             looped = MeshSequence(
-                mesh, frames.repeat(settings.preview_loops, 1, 1), fps=settings.fps
+                mesh, frames.repeat(settings.preview_loops, 1, 1), fps=settings.fps, loop=loop
             )
             outputs |= write_all(
                 looped, run.path, formats=videos, force=force, stem=ANIMATION_STEM, preview=preview
@@ -300,6 +316,16 @@ def _export(
         return {"obj": _write_obj_frames(run, mesh, frames, force)}
     log.info("wrote %s", ", ".join(str(p.name) for p in outputs.values()))
     return outputs
+
+
+def _loop_figures(frames: torch.Tensor, gt_frames: torch.Tensor | None = None) -> dict:
+    """metrics.json's ``loop_closure`` (and the ground truth's); none for under 3 frames."""
+    if frames.shape[0] < 3:
+        return {}
+    out = {"loop_closure": loop_closure(frames)}
+    if gt_frames is not None:
+        out["gt_loop_closure"] = loop_closure(gt_frames)
+    return out
 
 
 def _write_obj_frames(run: RunDirectory, mesh: Mesh, frames: torch.Tensor, force: bool) -> Path:

@@ -181,6 +181,8 @@ class DynamicResult:
     """Wall time of the optimization."""
     rig: RigDeformation | None = None
     """The optimized rig (``deformation="rig"``), else None."""
+    window: int = 0
+    """W, the frames of each step's window (L: every step saw the whole clip)."""
 
 
 class DynamicStage:
@@ -365,7 +367,15 @@ class DynamicStage:
             frames = self.frames().detach().to(torch.float32)
         offsets = None if self.vertex_offsets is None else self.vertex_offsets.detach().clone()
         return DynamicResult(
-            frames, self.canonical, self.field, offsets, history, skipped, seconds, self.rig
+            frames,
+            self.canonical,
+            self.field,
+            offsets,
+            history,
+            skipped,
+            seconds,
+            self.rig,
+            self.window_size,
         )
 
     # ------------------------------------------------------------------ internals

@@ -31,6 +31,9 @@ class MeshSequence:
     """Playback rate: frame i is shown at time i / fps seconds."""
     normals: Tensor | None = None
     """(L,V,3) float per-frame vertex normals, or None (viewers then compute their own)."""
+    loop: bool = False
+    """The clip is a cycle: frame L−1 leads back into frame 0 (players and previews loop
+    it without a pause; its last frame is not a repeat of the first)."""
 
     def __post_init__(self) -> None:
         mesh = self.mesh

@@ -394,7 +394,12 @@ class _Run:
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
-        seq = MeshSequence(canonical.to("cpu"), self.frames.cpu(), fps=self.config.export.fps)
+        seq = MeshSequence(
+            canonical.to("cpu"),
+            self.frames.cpu(),
+            fps=self.config.export.fps,
+            loop=self.config.dynamic.loop,
+        )
         tensors = {
             "canonical_vertices": canonical.vertices,
             "faces": canonical.faces,
@@ -451,7 +456,7 @@ class _Run:
         return metrics
 
     def final_metrics(self) -> dict[str, Any]:
-        from textmesh4d.geometry.metrics import sequence_metrics
+        from textmesh4d.geometry.metrics import loop_closure, sequence_metrics
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
@@ -461,6 +466,8 @@ class _Run:
             ),
             "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
         }
+        if self.frames.shape[0] >= 3:
+            out["loop_closure"] = loop_closure(self.frames.cpu())
         self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
         self.memory.stop()
