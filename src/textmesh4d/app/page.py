@@ -5,7 +5,9 @@ Stable element ids (for tests and users' own automation): ``prompt``, ``preset``
 finished and ``failed: <error>`` when it failed), ``preview``, ``viewer``, ``downloads``,
 ``runs``; also ``overrides`` (the advanced ``--set`` box), ``mesh``, ``animate-prompt`` and
 ``animate`` (Animate), ``run-choice``, ``open-run``, ``resume-run``, ``refresh-runs`` (Runs),
-``sheet``, ``video``, ``metrics`` and ``priors-note``.
+``sheet``, ``video``, ``metrics`` and ``priors-note``; ``window``, ``loop`` and ``seconds``
+(the clip options ``--window``, ``--loop``, ``--seconds``, entered as overrides before the
+advanced box's).
 
 The page polls the job it follows every ``poll_seconds`` (a ``gr.Timer``) and reads only the
 run directory (textmesh4d/app/runs.py); the job itself runs in a worker process.
@@ -135,13 +137,25 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         line = job_line(job.run_dir, job.status, queue.position(job.id), job.device)
         return [{"job": job.id}, *cleared(line)]
 
-    def on_generate(prompt, preset, seed, frames, overrides):
-        return start(lambda: submitter.generate(prompt, preset, seed, frames, overrides))
+    def on_generate(prompt, preset, seed, frames, overrides, window, loop, seconds):
+        return start(
+            lambda: submitter.generate(
+                prompt, preset, seed, frames, _with_clip(overrides, frames, window, loop, seconds)
+            )
+        )
 
-    def on_animate(upload, prompt, preset, seed, frames, overrides):
+    def on_animate(upload, prompt, preset, seed, frames, overrides, window, loop, seconds):
         name = Path(upload).name if upload else None
         return start(
-            lambda: submitter.animate(upload, prompt, preset, seed, frames, overrides, name)
+            lambda: submitter.animate(
+                upload,
+                prompt,
+                preset,
+                seed,
+                frames,
+                _with_clip(overrides, frames, window, loop, seconds),
+                name,
+            )  # fmt: skip
         )
 
     def on_resume(name):
@@ -203,6 +217,13 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
             frames = gr.Number(
                 0, precision=0, minimum=0, label="Frames (0: the preset's)", elem_id="frames"
             )
+            seconds = gr.Number(
+                0, minimum=0, label="Seconds at 24 fps (0: use Frames)", elem_id="seconds"
+            )
+            window = gr.Number(
+                None, precision=0, minimum=0, label="Window (blank: the prior's)", elem_id="window"
+            )
+            loop = gr.Checkbox(False, label="Loop", elem_id="loop")
         with gr.Accordion("Advanced: --set overrides (one key=value per line)", open=False):
             overrides = gr.Textbox(
                 lines=3,
@@ -266,7 +287,7 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         timer = gr.Timer(config.poll_seconds)
 
         shown = [progress, preview, viewer, sheet, video, metrics, files]
-        settings = [preset, seed, frames, overrides]
+        settings = [preset, seed, frames, overrides, window, loop, seconds]
         generate.click(on_generate, [prompt, *settings], [state, *shown])
         prompt.submit(on_generate, [prompt, *settings], [state, *shown])
         animate.click(on_animate, [mesh, motion, *settings], [state, *shown])
@@ -278,3 +299,16 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         refresh.click(runs_updates, None, [table, choice])
         page.load(runs_updates, None, [table, choice])
     return page
+
+
+def _with_clip(overrides, frames, window, loop, seconds) -> str:
+    """The advanced box's text with the clip fields' overrides in front (one-line errors)."""
+    from textmesh4d.dynamic.options import clip_overrides
+
+    items = clip_overrides(
+        "dynamic", "export",
+        window=None if window is None or window == "" else int(window),
+        loop=bool(loop), seconds=float(seconds) if seconds else None,
+        frames_given=bool(frames),
+    )  # fmt: skip
+    return "\n".join([*items, overrides or ""])

@@ -10,7 +10,11 @@ line::
 
 ``seed`` fixes that line's seed (otherwise each of ``--seeds``), ``frames`` the number of
 frames, ``mesh`` makes it an ``animate`` job (a relative path is relative to the prompt
-file's folder), ``set`` adds overrides after the command's ``--set``.
+file's folder), ``set`` adds overrides after the command's ``--set``. ``window``, ``loop``
+and ``seconds`` are ``--window``, ``--loop`` and ``--seconds`` (at 24 fps), entered as
+overrides before the line's ``set``::
+
+    {"prompt": "a bird flapping its wings", "seconds": 2, "window": 24, "loop": true}
 
 A job's directory name is ``<prompt slug>-s<seed>-<hash>``, the hash over everything that
 defines the job (preset, prompt, seed, frames, mesh path, overrides in order), so the same
@@ -46,7 +50,7 @@ paper."""
 JSON_LINES_SUFFIXES = (".jsonl", ".ndjson")
 """File name endings read as JSON Lines; any other prompt file is read as text."""
 
-_JSON_KEYS = ("prompt", "seed", "frames", "mesh", "set")
+_JSON_KEYS = ("prompt", "seed", "frames", "mesh", "set", "window", "loop", "seconds")
 
 RunState = Literal["done", "started", "new"]
 """What a run directory holds: a finished run, a run that has started (it has its
@@ -193,6 +197,7 @@ def _json_line(text: str, number: int, path: Path) -> PromptLine:
         sets = [sets]
     if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
         raise ConfigError(f"{where}: 'set' must be a list of key=value strings")
+    sets = _clip_sets(data, where) + sets
     return PromptLine(
         prompt=prompt.strip(),
         line=number,
@@ -201,6 +206,26 @@ def _json_line(text: str, number: int, path: Path) -> PromptLine:
         mesh=mesh,
         overrides=tuple(sets),
     )
+
+
+def _clip_sets(data: dict, where: str) -> list[str]:
+    """The line's ``window``, ``loop`` and ``seconds`` as ``dynamic.*`` / ``export.fps`` overrides."""
+    from textmesh4d.dynamic.options import clip_overrides
+
+    window, loop, seconds = data.get("window"), data.get("loop", False), data.get("seconds")
+    if window is not None and (isinstance(window, bool) or not isinstance(window, int)):
+        raise ConfigError(f"{where}: 'window' must be an integer")
+    if not isinstance(loop, bool):
+        raise ConfigError(f"{where}: 'loop' must be true or false")
+    if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float))):
+        raise ConfigError(f"{where}: 'seconds' must be a number")
+    try:
+        return clip_overrides(
+            "dynamic", "export", window=window, loop=loop, seconds=seconds,
+            frames_given=data.get("frames") is not None,
+        )  # fmt: skip
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def make_jobs(
