@@ -333,7 +333,9 @@ class ReferenceGuidance(Guidance):
                 f"asked for view {int(view_ids.max())}, frame {int(frame_ids.max())} of "
                 f"{self.num_views} views × {self.num_frames} frames"
             )
-        target = self._resized(self.targets[view_ids][:, frame_ids], (h, w)).to(frames)
+        # one gather of the B×W images: a window of a long reference copies only its frames
+        pick = (view_ids[:, None], frame_ids[None, :])
+        target = self._resized(self.targets[pick], (h, w)).to(frames)
         cfg = self.config
         # d loss / d (per-element loss): 1/B for "sum", 1/(number of elements) for "mean"
         norm = 1.0 / (b if cfg.reduction == "sum" else frames.numel())
@@ -348,9 +350,7 @@ class ReferenceGuidance(Guidance):
         loss = cfg.rgb_weight * rgb
         logs = {"rgb": float(rgb.detach())}
         if self.alpha is not None and inputs.alpha is not None and cfg.mask_weight > 0:
-            target_alpha = self._resized(self.alpha[view_ids][:, frame_ids], (h, w)).to(
-                inputs.alpha
-            )
+            target_alpha = self._resized(self.alpha[pick], (h, w)).to(inputs.alpha)
             alpha_norm = 1.0 / (b if cfg.reduction == "sum" else inputs.alpha.numel())
             mask = ((inputs.alpha - target_alpha) ** 2).sum() * alpha_norm
             loss = loss + cfg.mask_weight * mask
