@@ -10,11 +10,11 @@ in a separate, untimed step), on CUDA the peak allocated over the step; and the 
 that grows with L (per-frame parameters and their Adam moments).
 
 **Quality.** A known looping motion of ``--frames`` (48) frames, the ground truth of a
-built-in scene other than the demo's flag (``--scenes``, default ``tube``: a bend to one
-side and back, phase i/L), fitted from its reference views by
+built-in scene other than the demo's flag (``--scenes``, default ``tube``, a bend to one
+side and back, and ``flapping``, two wings beating; phase i/L), fitted from its reference views by
 {W = L; W = 12 with ``loop``; W = 12 without} at equal compute: the windowed fits get L/W
 times the steps. Reported: the Chamfer distance to the ground truth over all L frames
-(squared, as in metrics.json), and the wrap step's displacement (frame L−1 → 0, mean over
+(squared, as in metrics.json; ``rest``: the unmoved mesh's), and the wrap step's displacement (frame L−1 → 0, mean over
 vertices) over the ground truth's.
 
     python benchmarks/windows.py                         # both parts, a few minutes
@@ -156,10 +156,15 @@ def quality(args, device) -> list[dict]:
                 "displacement_ratio": fit["displacement_ratio"],
                 "gt_displacement_ratio": truth["displacement_ratio"],
             })  # fmt: skip
+        rest = scene.mesh.vertices.expand(length, -1, -1)
+        still = sequence_metrics(
+            rest, rest[0], scene.mesh.faces, scene.gt_frames, config=metrics_cfg
+        )
         base = next(r for r in rows if r["scene"] == scene_name and r["variant"] == "W=L")
         for r in rows:
             if r["scene"] == scene_name:
                 r["chamfer_over_full"] = r["chamfer_mean"] / base["chamfer_mean"]
+                r["rest_chamfer_mean"] = still["chamfer_mean"]
     return rows
 
 
@@ -170,7 +175,7 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=12)
     parser.add_argument("--repeat", type=int, default=15, help="timed steps per length")
     parser.add_argument("--cost-scene", default="tube")
-    parser.add_argument("--scenes", nargs="+", default=["tube"])
+    parser.add_argument("--scenes", nargs="+", default=["tube", "flapping"])
     parser.add_argument("--frames", type=int, default=48, help="L of the quality fits")
     parser.add_argument("--steps", type=int, default=60, help="steps of the W = L fit")
     parser.add_argument("--resolution", type=int, default=32, help="training render size")
@@ -210,12 +215,14 @@ def main() -> None:
         info["quality"] = rows
         print(f"fit quality, L={args.frames}, equal compute ({args.steps} steps at W=L)")
         print(
-            f"{'scene':>9} {'variant':>10} {'steps':>6} {'Chamfer':>10} {'x W=L':>6} {'wrap/GT':>8} {'s':>6}"
+            f"{'scene':>9} {'variant':>10} {'steps':>6} {'Chamfer':>10} {'x W=L':>6} "
+            f"{'rest':>9} {'wrap/GT':>8} {'s':>6}"
         )
         for r in rows:
             print(
                 f"{r['scene']:>9} {r['variant']:>10} {r['steps']:>6} {r['chamfer_mean']:>10.3g} "
-                f"{r['chamfer_over_full']:>6.2f} {r['wrap_over_gt']:>8.2f} {r['seconds']:>6.0f}"
+                f"{r['chamfer_over_full']:>6.2f} {r['rest_chamfer_mean']:>9.3g} "
+                f"{r['wrap_over_gt']:>8.2f} {r['seconds']:>6.0f}"
             )
     if args.json:
         args.json.write_text(json.dumps(info, indent=2) + "\n")
