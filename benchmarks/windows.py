@@ -18,7 +18,7 @@ times the steps. Reported: the Chamfer distance to the ground truth over all L f
 vertices) over the ground truth's.
 
     python benchmarks/windows.py                         # both parts, a few minutes
-    python benchmarks/windows.py --part cost --repeat 9
+    python benchmarks/windows.py --part cost --full      # and the unwindowed W = L steps
     python benchmarks/windows.py --part quality --scenes tube flapping --steps 80
     python benchmarks/windows.py --threads 2 --json windows.json
 """
@@ -79,42 +79,45 @@ def _stage(
 
 
 def cost(args, device) -> list[dict]:
-    lengths = args.lengths
+    # every L with W = --window, and (--full) with W = L: the unwindowed stage's step
+    keys = [(n, args.window) for n in args.lengths]
+    if args.full:
+        keys += [(n, n) for n in args.lengths if n != args.window]
     # stride windows: after the warm-up every frame has its Adam moments (allocated on a
     # frame's first window), so the timed and profiled steps are steady-state ones
     stages = {
-        n: _stage(args.cost_scene, n, args.window, False, 10**6, args, device, "stride")[1]
-        for n in lengths
+        (n, w): _stage(args.cost_scene, n, w, False, 10**6, args, device, "stride")[1]
+        for n, w in keys
     }
-    times: dict[int, list[float]] = {n: [] for n in lengths}
-    peaks: dict[int, list[int]] = {n: [] for n in lengths}
-    warm = {n: stages[n].sampler.coverage_bound() + 1 for n in lengths}
-    for n in lengths:  # warm-up: caches, first allocations, every frame's Adam state
-        for step in range(warm[n]):
-            stages[n].step(step)
+    times: dict = {k: [] for k in keys}
+    peaks: dict = {k: [] for k in keys}
+    warm = {k: stages[k].sampler.coverage_bound() + 1 for k in keys}
+    for k in keys:  # warm-up: caches, first allocations, every frame's Adam state
+        for step in range(warm[k]):
+            stages[k].step(step)
     cuda = device.type == "cuda"
     for rep in range(1, args.repeat + 1):
-        for n in lengths:
+        for k in keys:
             if cuda:
                 torch.cuda.synchronize()
                 torch.cuda.reset_peak_memory_stats()
                 base = torch.cuda.memory_allocated()
             start = time.perf_counter()
-            stages[n].step(warm[n] + rep)
+            stages[k].step(warm[k] + rep)
             if cuda:
                 torch.cuda.synchronize()
-                peaks[n].append(torch.cuda.max_memory_allocated() - base)
-            times[n].append(time.perf_counter() - start)
+                peaks[k].append(torch.cuda.max_memory_allocated() - base)
+            times[k].append(time.perf_counter() - start)
     if not cuda:  # one profiled step each (the profiler slows it: not timed)
-        for n in lengths:
-            peaks[n].append(_step_peak_bytes(stages[n], warm[n] + args.repeat + 1))
+        for k in keys:
+            peaks[k].append(_step_peak_bytes(stages[k], warm[k] + args.repeat + 1))
     rows = []
-    for n in lengths:
-        peak = max(peaks[n]) if peaks[n] else None
+    for k in keys:
+        peak = max(peaks[k]) if peaks[k] else None
         # what grows with L: the per-frame parameters and their two Adam moments
-        state = 3 * sum(p.numel() * p.element_size() for p in stages[n].parameters)
+        state = 3 * sum(p.numel() * p.element_size() for p in stages[k].parameters)
         rows.append({
-            "L": n, "W": args.window, "seconds": statistics.median(times[n]),
+            "L": k[0], "W": k[1], "seconds": statistics.median(times[k]),
             "peak_bytes": peak, "state_bytes": state,
         })  # fmt: skip
     first = rows[0]
@@ -174,6 +177,7 @@ def main() -> None:
     parser.add_argument("--lengths", type=int, nargs="+", default=[12, 48, 120])
     parser.add_argument("--window", type=int, default=12)
     parser.add_argument("--repeat", type=int, default=15, help="timed steps per length")
+    parser.add_argument("--full", action="store_true", help="also time W = L at every L")
     parser.add_argument("--cost-scene", default="tube")
     parser.add_argument("--scenes", nargs="+", default=["tube", "flapping"])
     parser.add_argument("--frames", type=int, default=48, help="L of the quality fits")
@@ -202,12 +206,15 @@ def main() -> None:
         print(
             f"step cost, W={args.window}, {args.views} views at {args.resolution}px ({args.cost_scene})"
         )
-        print(f"{'L':>5} {'ms/step':>9} {'x L0':>6} {'peak MiB':>9} {'x L0':>6} {'state MiB':>10}")
+        print(
+            f"{'L':>5} {'W':>4} {'ms/step':>9} {'x L0':>6} {'peak MiB':>9} {'x L0':>6} "
+            f"{'state MiB':>10}"
+        )
         for r in rows:
             mib = "n/a" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.1f}"
             mem = "n/a" if r["memory_ratio"] is None else f"{r['memory_ratio']:.2f}"
             print(
-                f"{r['L']:>5} {1000 * r['seconds']:>9.1f} {r['time_ratio']:>6.2f} {mib:>9} {mem:>6} "
+                f"{r['L']:>5} {r['W']:>4} {1000 * r['seconds']:>9.1f} {r['time_ratio']:>6.2f} {mib:>9} {mem:>6} "
                 f"{r['state_bytes'] / 2**20:>10.2f}"
             )
     if args.part in ("quality", "both"):

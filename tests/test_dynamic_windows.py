@@ -354,3 +354,41 @@ def test_batch_lines_take_window_loop_and_seconds(tmp_path):
     path.write_text('{"prompt": "a bird", "seconds": 0}\n')
     with pytest.raises(ConfigError, match="p.jsonl:1: --seconds must be positive"):
         read_prompts(path)
+
+
+def test_an_interrupted_windowed_loop_run_resumes_to_the_uninterrupted_result(
+    tmp_path, monkeypatch
+):
+    import json
+    from pathlib import Path
+
+    from textmesh4d.pipeline import generate, resolve_config, resume
+    from textmesh4d.pipeline.state import CHECKPOINT_NAME
+
+    mesh = Path(__file__).resolve().parents[1] / "src" / "textmesh4d" / "assets" / "cube.obj"
+    overrides = [
+        "dynamic.steps=6", "dynamic.num_frames=6", "dynamic.window=3", "dynamic.loop=true",
+        "checkpoints.every=2", "checkpoints.preview_every=0", "export.formats=(glb,)",
+        "evaluation.clip_score=false", "threads=1",
+    ]  # fmt: skip
+    cfg = resolve_config("cpu-tiny", prompt="a box hopping", from_mesh=mesh, overrides=overrides)
+    whole = generate(cfg, tmp_path / "whole", progress=False)
+
+    real_step = DynamicStage.step
+
+    def stop_at_four(self, step):
+        if step == 4:  # after the checkpoint of step 4
+            raise KeyboardInterrupt
+        return real_step(self, step)
+
+    monkeypatch.setattr(DynamicStage, "step", stop_at_four)
+    with pytest.raises(KeyboardInterrupt):
+        generate(cfg, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(DynamicStage, "step", real_step)
+    saved = torch.load(tmp_path / "cut" / CHECKPOINT_NAME, weights_only=True)["dynamic"]
+    assert saved["step"] == 4 and saved["stage"]["window"]["count"] == 4  # resumes mid-way
+    resumed = resume(tmp_path / "cut", progress=False)
+    assert torch.equal(resumed.frames, whole.frames)
+    metrics = json.loads((tmp_path / "whole" / "metrics.json").read_text())
+    closure = metrics["loop_closure"]
+    assert closure["wrap_displacement"] > 0 and closure["displacement_ratio"] is not None

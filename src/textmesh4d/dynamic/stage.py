@@ -3,18 +3,28 @@
 Parameters per frame i (``deformation="jacobian"``, the method): Jacobian offsets ΔJ_i
 (F,3,3), a rotation r_i (6D) and a translation t_i, held by a
 :class:`~textmesh4d.geometry.jacobian_field.JacobianDeformationField`; the canonical
-J^s stays fixed. Each step
+J^s stays fixed. The deformations share one interface
+(:mod:`textmesh4d.dynamic.deformations`). Each step
 
-1. draws the cameras: the guidance's proposal if it makes one (reference views), else
+1. draws its window of W consecutive frames (``window``, ``window_starts``, ``loop``;
+   :mod:`textmesh4d.dynamic.windows`); W = L gives the whole clip every step;
+2. draws the cameras: the guidance's proposal if it makes one (reference views), else
    ``views_per_step`` orbit cameras from the configured ranges;
-2. integrates all L frames at once, V_i = R_i(Poisson(V_s, F, J^s + ΔJ_i)) + t_i;
-3. renders the L frames from every camera as one batch of B·L images (texture fixed)
-   and hands the (B,L,H,W,3) videos to the guidance;
-4. adds the regularizers (DESIGN.md):
-   ``L = L_guidance + λ1·L_G-SR + λ2·L_L-SR + λ3·L_smooth + λ4·L_dof``;
-5. back-propagates, and takes an Adam step unless a gradient holds NaN or Inf: then the
+3. integrates the window's frames at once, V_i = R_i(Poisson(V_s, F, J^s + ΔJ_i)) + t_i
+   (one solve of W right-hand sides);
+4. renders them from every camera as one batch of B·W images (texture fixed) and hands
+   the (B,W,H,W,3) videos, with their frame indices, to the guidance;
+5. adds the regularizers (DESIGN.md):
+   ``L = L_guidance + λ1·L_G-SR + λ2·L_L-SR + λ3·L_smooth + λ4·L_dof``: G-SR and ARAP
+   summed over the window's frames, the smoothness along the window's chain (its frames
+   and their neighbours, frame L−1 → 0 with a loop) divided by the clip's pair count, the
+   dof mean over the window's frames times W/L — each term the window's share of the
+   whole clip's objective, equal to it when W = L;
+6. back-propagates, and takes an Adam step unless a gradient holds NaN or Inf: then the
    step is skipped (counted in :attr:`DynamicResult.skipped_steps`) and no parameter or
-   optimizer state changes.
+   optimizer state changes. Frames outside the window get no gradient and Adam leaves
+   them, their moments and step counts as they are (per-frame parameters,
+   :mod:`textmesh4d.dynamic.deformations.base`).
 
 ``deformation="vertex"`` (Var-A of the ablation) replaces the field by free per-vertex
 offsets (L,V,3), V_i = V_s + O_i, with the regularizers defined for it: L-SR (ARAP),
