@@ -392,3 +392,50 @@ def test_an_interrupted_windowed_loop_run_resumes_to_the_uninterrupted_result(
     metrics = json.loads((tmp_path / "whole" / "metrics.json").read_text())
     closure = metrics["loop_closure"]
     assert closure["wrap_displacement"] > 0 and closure["displacement_ratio"] is not None
+
+
+def test_a_reference_scored_a_window_at_a_time_compares_those_frames():
+    mesh = _plane(3)
+    gt = apply_motion(mesh.vertices, "twist", 6, 0.4)
+    guidance = _reference(mesh, gt)
+    frames = torch.rand(2, 3, 16, 16, 3, generator=torch.Generator().manual_seed(0))
+    cams, ids = guidance.cameras[[1, 3]], torch.tensor([1, 3])
+    wrapped = torch.tensor([5, 0, 1])  # a loop window over the wrap
+    loss = guidance(GuidanceInput(frames, cams, 0, 1, view_ids=ids, frame_ids=wrapped)).loss
+    target = guidance.targets[ids][:, wrapped]
+    assert torch.equal(loss, ((frames - target) ** 2).sum() / 2)
+
+
+def test_demo_and_fit_take_the_clip_options(tmp_path, capsys):
+    import json
+
+    from textmesh4d.cli import main
+    from textmesh4d.export import read_sequence
+
+    small = ["--quiet", "--resolution", "24", "--set", "export.formats=(glb,)"]
+    small += ["--set", "metric_samples=500", "--set", "reference_resolution=24"]
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--scene", "tube", "--steps", "3"]
+    argv += ["--seconds", "0.5", "--fps", "12", "--window", "3", "--loop", *small]
+    assert main(argv) == 0, capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["num_frames"], metrics["window"], metrics["loop"]) == (6, 3, True)
+    assert metrics["stage"]["window_starts"] == "random"
+    assert set(metrics["loop_closure"]) >= {"wrap_displacement", "displacement_ratio"}
+    # the ground truth loops: its wrap step is an ordinary step
+    assert 0.5 < metrics["gt_loop_closure"]["displacement_ratio"] < 2.0
+    assert read_sequence(out / "animation.glb").frames.shape[0] == 6
+
+    fit = ["fit", str(out / "canonical.obj"), str(out / "reference"), "--steps", "2"]
+    fit += ["--quiet", "--resolution", "24", "--set", "export.formats=(glb,)"]
+    fit += ["--set", "metric_samples=500"]
+    assert main([*fit, "--out", str(tmp_path / "fit"), "--loop", "--window", "4"]) == 0
+    fitted = json.loads((tmp_path / "fit" / "metrics.json").read_text())
+    assert (fitted["num_frames"], fitted["window"], fitted["loop"]) == (6, 4, True)
+    # the folder fixes L: a window above it, or --seconds that disagree, stop before any work
+    for extra in (["--window", "7"], ["--seconds", "1", "--fps", "12"]):
+        capsys.readouterr()
+        bad = tmp_path / "bad"
+        assert main([*fit, "--out", str(bad), *extra]) != 0
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and not bad.exists(), err
