@@ -439,3 +439,16 @@ def test_demo_and_fit_take_the_clip_options(tmp_path, capsys):
         assert main([*fit, "--out", str(bad), *extra]) != 0
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and not bad.exists(), err
+
+
+def test_video_priors_name_their_native_frame_count():
+    from types import SimpleNamespace
+
+    from textmesh4d.guidance.base import Guidance
+    from textmesh4d.guidance.video import MODELSCOPE_MODEL, VideoSDS, VideoSDSConfig
+
+    native = VideoSDS.native_frames.fget
+    assert native(SimpleNamespace(config=VideoSDSConfig())) == 24  # ZeroScope v2 576w
+    assert native(SimpleNamespace(config=VideoSDSConfig(model=MODELSCOPE_MODEL))) == 16
+    assert native(SimpleNamespace(config=VideoSDSConfig(native_frames=8))) == 8
+    assert Guidance.native_frames is None and ReferenceGuidance.native_frames is None

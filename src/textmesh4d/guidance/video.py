@@ -58,9 +58,9 @@ class VideoSDSConfig:
     """Negative prompt; view suffixes off (the motion prompt is used as given)."""
     vae: VaeEncodeConfig = param(default_factory=lambda: VaeEncodeConfig(chunk_size=1))
     """VAE encoding: one frame per call by default; ``frames_with_grad`` for less memory."""
-    native_frames: int = param(24, ge=2)
-    """Frames of the clips the model was trained on, the dynamic stage's default window
-    (ZeroScope v2 576w: 24; ModelScope: 16)."""
+    native_frames: int | None = param(None, ge=2)
+    """Frames of the clips the model was trained on, the dynamic stage's default window;
+    None: from ``model`` (ModelScope 16, otherwise ZeroScope v2 576w's 24)."""
     seed: int | None = 0
     """Seed of the guidance's timestep and noise draws; None: torch's global RNG."""
 
@@ -83,7 +83,10 @@ class VideoSDS(LatentScoreDistillation):
 
     @property
     def native_frames(self) -> int:
-        return self.config.native_frames
+        if self.config.native_frames is not None:
+            return self.config.native_frames
+        model = self.config.model.lower()
+        return 16 if ("text-to-video-ms" in model or "modelscope" in model) else 24
 
     def on_device_change(self, device: torch.device) -> None:
         self.prompts = self.prompts.to(device)
