@@ -50,12 +50,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from textmesh4d.config import param
-from textmesh4d.dynamic.deformations import (
-    Deformation,
-    LossTerm,
-    VertexDeformation,
-    build_deformation,
-)
+from textmesh4d.dynamic.deformations import Deformation, LossTerm, build_deformation
 from textmesh4d.dynamic.deformations.base import per_frame_optimizer_state
 from textmesh4d.dynamic.rig import RigDeformation
 from textmesh4d.dynamic.windows import (
@@ -265,7 +260,7 @@ class DynamicStage:
     @property
     def vertex_offsets(self) -> Tensor | None:
         """(L,V,3) the current offsets (``deformation="vertex"``), else None."""
-        return self.deformation.offsets if isinstance(self.deformation, VertexDeformation) else None
+        return getattr(self.deformation, "vertex_offsets", None)
 
     @property
     def rig(self) -> RigDeformation | None:

@@ -35,16 +35,16 @@ class VertexDeformation(Deformation):
     ) -> None:
         self.config = config
         self.canonical = canonical_vertices(mesh.vertices, mesh.faces, static_offsets)
-        self.offsets = torch.zeros(
+        self.vertex_offsets = torch.zeros(
             config.num_frames, *mesh.vertices.shape, dtype=mesh.vertices.dtype,
             device=mesh.vertices.device,
         )  # fmt: skip
         """(L,V,3) the current offsets of every frame."""
-        self.views = frame_views(self.offsets)
+        self.views = frame_views(self.vertex_offsets)
 
     @property
     def num_frames(self) -> int:
-        return int(self.offsets.shape[0])
+        return int(self.vertex_offsets.shape[0])
 
     def frames(self, indices: Tensor | None = None) -> Tensor:
         idx = torch.arange(self.num_frames) if indices is None else indices
@@ -59,8 +59,8 @@ class VertexDeformation(Deformation):
         return offset_smoothness_loss(offsets, count=window.pairs_total)
 
     def state_dict(self) -> dict:
-        return {"vertex_offsets": self.offsets.detach().clone()}
+        return {"vertex_offsets": self.vertex_offsets.detach().clone()}
 
     def load_state_dict(self, state: dict) -> None:
         with torch.no_grad():
-            self.offsets.copy_(state["vertex_offsets"])
+            self.vertex_offsets.copy_(state["vertex_offsets"])
