@@ -376,13 +376,16 @@ def test_an_interrupted_windowed_loop_run_resumes_to_the_uninterrupted_result(
 
     real_step = DynamicStage.step
 
+    class Cut(Exception):
+        """The process dies here (a stand-in for a kill)."""
+
     def stop_at_four(self, step):
         if step == 4:  # after the checkpoint of step 4
-            raise KeyboardInterrupt
+            raise Cut
         return real_step(self, step)
 
     monkeypatch.setattr(DynamicStage, "step", stop_at_four)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Cut):
         generate(cfg, tmp_path / "cut", progress=False)
     monkeypatch.setattr(DynamicStage, "step", real_step)
     saved = torch.load(tmp_path / "cut" / CHECKPOINT_NAME, weights_only=True)["dynamic"]
