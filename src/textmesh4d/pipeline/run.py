@@ -399,7 +399,12 @@ class _Run:
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
-        seq = MeshSequence(canonical.to("cpu"), self.frames.cpu(), fps=self.config.export.fps)
+        seq = MeshSequence(
+            canonical.to("cpu"),
+            self.frames.cpu(),
+            fps=self.config.export.fps,
+            loop=self.config.dynamic.loop,
+        )
         tensors = {
             "canonical_vertices": canonical.vertices,
             "faces": canonical.faces,
@@ -456,7 +461,7 @@ class _Run:
         return metrics
 
     def final_metrics(self) -> dict[str, Any]:
-        from textmesh4d.geometry.metrics import sequence_metrics
+        from textmesh4d.geometry.metrics import loop_closure, sequence_metrics
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
@@ -466,6 +471,8 @@ class _Run:
             ),
             "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
         }
+        if self.frames.shape[0] >= 3:
+            out["loop_closure"] = loop_closure(self.frames.cpu())
         self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
         self.memory.stop()
