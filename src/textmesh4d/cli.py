@@ -80,6 +80,7 @@ def mesh_info(
 
 
 # --- convert, view (export) ---
+from textmesh4d.export.blender_cli import BlenderOption, blender_app  # noqa: E402
 
 
 @app.command("convert")
@@ -90,7 +91,8 @@ def convert(
     dst: Annotated[
         Path,
         typer.Argument(
-            help="Output: .glb, .usd/.usdc/.usda, .mp4/.gif (preview), .png (contact sheet), or a folder (OBJ frames)."
+            help="Output: .glb, .usd/.usdc/.usda, .mp4/.gif (preview), .png (contact sheet), "
+            ".fbx/.abc (Blender), or a folder (OBJ frames)."
         ),
     ],
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")] = False,
@@ -98,11 +100,12 @@ def convert(
         float | None,
         typer.Option("--fps", help="Frame rate of the output (default: the source's)."),
     ] = None,
+    blender: BlenderOption = None,
 ) -> None:
     """Convert a 4D mesh between formats, chosen by the destination's extension."""
     from textmesh4d.export.convert import convert_sequence
 
-    out = convert_sequence(src, dst, force=force, fps=fps)
+    out = convert_sequence(src, dst, force=force, fps=fps, blender=blender)
     typer.echo(f"wrote {out}")
 
 
@@ -131,6 +134,10 @@ def view(
             server.serve_forever()
         except KeyboardInterrupt:
             typer.echo("stopped")
+
+
+# --- blender (export; FBX and Alembic) ---
+app.add_typer(blender_app, name="blender")
 
 
 # --- rig (export; Dem Bones is imported only when it runs) ---

@@ -46,3 +46,11 @@ class RunStopped(TextMesh4DError):
     """A run stopped on request (its stop file) after writing a checkpoint; resume continues it."""
 
     exit_code: int = 130
+
+
+class BlenderNotFoundError(ExportError):
+    """The FBX and Alembic exports need Blender, and none was found or the one given is not one."""
+
+
+class BlenderError(ExportError):
+    """Blender (the child process writing or reading FBX, Alembic...) reported a failure."""

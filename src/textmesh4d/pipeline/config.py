@@ -16,7 +16,7 @@ from pathlib import Path
 from textmesh4d.config import apply_overrides, param, validate
 from textmesh4d.dynamic.stage import DynamicStageConfig
 from textmesh4d.errors import ConfigError
-from textmesh4d.export.convert import FORMATS, KNOWN_FORMATS
+from textmesh4d.export.convert import BLENDER_FORMATS, FORMATS, KNOWN_FORMATS
 from textmesh4d.export.preview import PreviewConfig
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.guidance.clip_score import CLIPScoreConfig
@@ -29,14 +29,17 @@ class ExportConfig:
     """What the run writes at the end."""
 
     formats: tuple[str, ...] = FORMATS
-    """Export formats (glb, usd, obj, mp4, gif, png; the rigs glb-skinned and usd-skel only
-    when listed)."""
+    """Export formats (glb, usd, obj, mp4, gif, png; the rigs glb-skinned and usd-skel, and
+    Blender's fbx and abc, only when listed)."""
     fps: float = param(24.0, gt=0)
     """Playback rate of the animation."""
     preview: PreviewConfig = field(default_factory=PreviewConfig)
     """Rendering of the video and contact-sheet exports."""
     rig: RigConfig = field(default_factory=RigConfig)
     """Skinning decomposition of the glb-skinned and usd-skel exports."""
+    blender: str = ""
+    """Blender for the fbx and abc exports: an executable or a Python that imports bpy
+    ("": $TEXTMESH4D_BLENDER, else the sidecar of `textmesh4d blender install`)."""
 
     def check(self) -> None:
         unknown = [f for f in self.formats if f not in KNOWN_FORMATS]
@@ -44,6 +47,10 @@ class ExportConfig:
             raise ConfigError(
                 f"export.formats: unknown format {unknown[0]!r} (known: {', '.join(KNOWN_FORMATS)})"
             )
+        if any(f in BLENDER_FORMATS for f in self.formats):
+            from textmesh4d.export.blender import find_blender
+
+            find_blender(self.blender or None)  # before any work: one line naming the ways
 
 
 @dataclass

@@ -418,6 +418,7 @@ class _Run:
             force=True,
             preview=self.config.export.preview,
             rig=self.config.export.rig,
+            blender=self.config.export.blender or None,
         )
         self.exports = paths
         return paths

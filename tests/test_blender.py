@@ -1,0 +1,235 @@
+"""Blender as the checker: every format we write (morph and skinned GLB, USD, FBX, Alembic)
+imported back with Blender's own importers, the evaluated world-space vertices of every frame
+compared with the sequence; the FBX/ABC exports, `convert`, `blender check`, and the one-line
+errors when Blender is missing or is not one."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from test_export_formats import twisting_cube
+from textmesh4d.cli import main
+from textmesh4d.config import validate
+from textmesh4d.errors import BlenderError, BlenderNotFoundError
+from textmesh4d.export import write_all
+from textmesh4d.export.blender import ENV, find_blender, run_jobs
+from textmesh4d.export.rig import RigConfig
+from textmesh4d.pipeline import ExportConfig
+
+MORPH_TOLERANCE = 1e-5
+"""Morph and cache formats: worst vertex error as a fraction of the bounding-box diagonal
+(float32 storage gives ~1e-7 of it)."""
+SKIN_MARGIN = 5e-4
+"""Skinned formats: the rig's own worst error plus this fraction of the diagonal (Blender's
+float32 skinning and the bones' re-orientation on import)."""
+
+
+@pytest.fixture(scope="module")
+def blender():
+    try:
+        return find_blender()
+    except BlenderNotFoundError as exc:
+        pytest.fail(f"{exc} (make test creates the sidecar)")
+
+
+def glb_animations(path: Path) -> list[str]:
+    """The names of a GLB's animations, from its JSON chunk."""
+    data = path.read_bytes()
+    (length,) = struct.unpack("<I", data[12:16])
+    return [a.get("name", "") for a in json.loads(data[20 : 20 + length]).get("animations", [])]
+
+
+def match(got: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
+    """Map Blender's vertices (L,G,3) to the sequence's (L,V,3) by whole trajectories (seam
+    copies of a vertex share theirs); the map (G,) and the worst distance over all frames."""
+    length = ref.shape[0]
+    assert got.shape[0] == length, f"{got.shape[0]} frames, expected {length}"
+    feats = [a.transpose(1, 0, 2).reshape(a.shape[1], -1) for a in (got, ref)]
+    _, index = cKDTree(feats[1]).query(feats[0])
+    assert set(index.tolist()) == set(range(ref.shape[1])), "a vertex of the sequence is missing"
+    return index, float(np.linalg.norm(got - ref[:, index], axis=-1).max())
+
+
+def corners(faces: np.ndarray, uvs: np.ndarray, uv_faces: np.ndarray) -> set:
+    """Every triangle corner as (vertex, u, v), UVs rounded to float32 precision."""
+    uv = np.round(uvs[uv_faces.reshape(-1)], 5)
+    return {(int(v), float(a), float(b)) for v, (a, b) in zip(faces.reshape(-1), uv)}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, blender):
+    """The twisting cube (texture, vertex colors, a normalization offset) in every format,
+    the FBX twice (armature from the rig; shape keys through `convert`), all sampled in
+    Blender in one process."""
+    folder = tmp_path_factory.mktemp("blender") / "out dir é"
+    seq = twisting_cube(6)
+    formats = ("glb", "usd", "glb-skinned", "fbx", "abc")
+    rig_config = RigConfig(bones=4, iterations=10, threads=1)
+    paths = write_all(seq, folder, formats=formats, rig=rig_config)
+    rig = json.loads((folder / "animation_rig.json").read_text())
+    morph_fbx = folder / "morph.fbx"
+    assert main(["convert", str(paths["glb"]), str(morph_fbx)]) == 0
+    files = {**paths, "fbx-morph": morph_fbx}
+    jobs = [
+        {"op": "sample", "src": str(files[k]), "fps": seq.fps, "out": str(folder / f"{k}.npz")}
+        for k in ("glb", "glb-skinned", "usd", "fbx", "fbx-morph", "abc")
+    ]
+    results = run_jobs(jobs, blender)
+    samples = {job["src"]: (res, np.load(job["out"])) for job, res in zip(jobs, results)}
+    return seq, files, rig, {k: samples[str(p)] for k, p in files.items() if str(p) in samples}
+
+
+@pytest.mark.parametrize("fmt", ["glb", "usd", "fbx-morph", "abc"])
+def test_morph_and_cache_formats_give_every_frame(written, fmt):
+    seq, files, _, samples = written
+    ref = seq.world_frames().numpy()
+    lo, hi = ref.reshape(-1, 3).min(0), ref.reshape(-1, 3).max(0)
+    diagonal = float(np.linalg.norm(hi - lo))
+    report, arrays = samples[fmt]
+    assert len(report["clips"]) == 1
+    clip = report["clips"][0]
+    assert clip["frames"] == seq.num_frames
+    index, worst = match(arrays[clip["key"]], ref)
+    assert worst <= MORPH_TOLERANCE * diagonal, f"{fmt}: {worst / diagonal:.3g} of the diagonal"
+    # the UVs: every Blender corner is one of the mesh's (vertex, uv) corners and all are there
+    mesh = seq.mesh
+    ours = corners(mesh.faces.numpy(), mesh.uvs.numpy(), mesh.uv_faces.numpy())
+    loops = index[arrays["loops"].reshape(-1)]
+    theirs = {(int(v), *map(float, np.round(uv, 5))) for v, uv in zip(loops, arrays["uv"])}
+    assert theirs == ours
+    if fmt in ("glb", "fbx-morph"):
+        assert report["motion"] == "shape keys"
+        assert report["fps"] == pytest.approx(seq.fps)  # the file's own rate
+        name = glb_animations(files["glb"])[0]
+        assert clip["action"].split("|")[-1] == name  # FBX's take is Key|<name>
+        assert [tuple(s) for s in report["images"]] == [tuple(mesh.texture.shape[1::-1])]
+    else:
+        assert report["motion"] == "cache"
+
+
+@pytest.mark.parametrize("fmt", ["glb-skinned", "fbx"])
+def test_skinned_formats_within_the_rigs_error(written, fmt):
+    seq, files, rig, samples = written
+    report, arrays = samples[fmt]
+    assert report["motion"] == "armature"
+    # a weighted vertex group per bone (the skinned GLB also has its root joint, unweighted)
+    assert report["weighted_groups"] == rig["bones"]
+    assert report["fps"] == pytest.approx(seq.fps)
+    (clip,) = report["clips"]
+    assert clip["frames"] == seq.num_frames
+    assert clip["action"].split("|")[-1] == glb_animations(files["glb-skinned"])[0]
+    _, worst = match(arrays[clip["key"]], seq.world_frames().numpy())
+    diagonal = rig["error"]["diagonal"]
+    bound = (rig["error"]["max"] + SKIN_MARGIN) * diagonal
+    assert worst <= bound, f"{fmt}: {worst / diagonal:.4g} vs the rig's {rig['error']['max']:.4g}"
+    if fmt == "fbx":
+        assert [tuple(s) for s in report["images"]] == [tuple(seq.mesh.texture.shape[1::-1])]
+
+
+def test_fps_sets_the_output_rate(tmp_path, blender, written):
+    """`convert --fps` keeps the frames and changes their rate: Alembic at 24 fps of a 12 fps
+    GLB samples at 24 fps into the same six frames."""
+    seq, files, _, _ = written
+    out = tmp_path / "fast.abc"
+    assert main(["convert", str(files["glb"]), str(out), "--fps", "24"]) == 0
+    job = {"op": "sample", "src": str(out), "fps": 24.0, "out": str(tmp_path / "s.npz")}
+    (report,) = run_jobs([job], blender)
+    _, worst = match(np.load(job["out"])["clip0"], seq.world_frames().numpy())
+    assert report["clips"][0]["frames"] == seq.num_frames and worst < 1e-4
+
+
+def fake_blender(tmp_path: Path, sidecar: Path) -> Path:
+    """A stand-in for a Blender executable: answers --version as Blender does and runs
+    `-b --factory-startup --python SCRIPT -- ARGS` with a Python that imports bpy."""
+    script = tmp_path / "blender"
+    script.write_text(
+        "#!/bin/sh\n"
+        'if [ "$1" = --version ]; then echo "Blender 5.0.1"; exit 0; fi\n'
+        '[ "$1 $2 $3" = "-b --factory-startup --python" ] || exit 3\n'
+        f'script="$4"; shift 4; exec "{sidecar}" "$script" "$@"\n'
+    )
+    script.chmod(script.stat().st_mode | stat.S_IEXEC)
+    return script
+
+
+def test_a_blender_executable_runs_the_child(tmp_path, blender, written, capsys):
+    exe = fake_blender(tmp_path, blender.path)
+    found = find_blender(exe)
+    assert (found.kind, found.version, found.source) == ("blender", "5.0.1", "--blender")
+    seq, files, _, _ = written
+    out = tmp_path / "anim.fbx"
+    assert main(["convert", str(files["glb"]), str(out), "--blender", str(exe)]) == 0
+    assert out.read_bytes()[:18] == b"Kaydara FBX Binary"
+    assert main(["blender", "check", "--blender", str(exe)]) == 0
+    assert "Blender 5.0.1 (Blender)" in capsys.readouterr().out
+
+
+def test_blender_check_says_what_and_how(blender, capsys):
+    assert main(["blender", "check"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line == (
+        f"Blender {blender.version} (Python with bpy) at {blender.path}, found by {blender.source}"
+    )
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture
+def no_blender(monkeypatch, tmp_path):
+    monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty cache"))
+
+
+def one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_fbx_without_blender_is_one_line_before_any_work(no_blender, tmp_path, capsys):
+    with pytest.raises(BlenderNotFoundError, match="TEXTMESH4D_BLENDER.*blender install"):
+        write_all(twisting_cube(3), tmp_path / "out", formats=("glb", "fbx"))
+    assert not (tmp_path / "out").exists()  # nothing written
+    with pytest.raises(BlenderNotFoundError, match="--blender PATH"):
+        validate(ExportConfig(formats=("glb", "abc")))  # a run stops at its config
+    validate(ExportConfig(formats=("glb",)))  # no Blender needed without fbx/abc
+    src = tmp_path / "a.glb"
+    write_all(twisting_cube(3), tmp_path, formats=("glb",), stem="a")
+    assert main(["convert", str(src), str(tmp_path / "a.fbx")]) == 2
+    line = one_error_line(capsys)
+    assert "TEXTMESH4D_BLENDER" in line and "textmesh4d blender install" in line
+    assert not (tmp_path / "a.fbx").exists()
+
+
+@pytest.mark.parametrize("what", ["shell script", "python without bpy", "missing"])
+def test_a_blender_that_is_not_one_is_one_line(what, monkeypatch, tmp_path, capsys):
+    if what == "shell script":
+        path = tmp_path / "not blender"
+        path.write_text("#!/bin/sh\necho hello\n")
+        path.chmod(0o755)
+    elif what == "python without bpy":
+        path = Path(os.sys.executable)  # the project's own Python: it has no bpy
+    else:
+        path = tmp_path / "nowhere" / "blender"
+    monkeypatch.setenv(ENV, str(path))
+    assert main(["blender", "check"]) == 2
+    line = one_error_line(capsys)
+    assert line.startswith(f"error: {ENV} {path}:") and "blender install" in line
+
+
+def test_a_child_error_comes_back_as_one_line(tmp_path, blender, capsys):
+    bad = tmp_path / "bad.glb"
+    bad.write_text("not a glb")
+    with pytest.raises(BlenderError, match="bad.glb: not a binary glTF file"):
+        run_jobs([{"op": "export", "src": str(bad), "format": "fbx", "out": "x.fbx"}], blender)
+    assert main(["convert", str(bad), str(tmp_path / "bad.fbx")]) == 2
+    assert "not a binary glTF file" in one_error_line(capsys)
