@@ -5,7 +5,7 @@ PIP := $(VENV)/bin/pip
 # torch==2.13.0 first: on a CPU machine it is the local CPU build; a bare `torch` would pull CUDA.
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: demo test install install-dev viewer browser lint clean
+.PHONY: demo test install install-dev viewer browser blender lint clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -33,10 +33,16 @@ browser:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install chromium' for the viewer test"; fi; }
 
-demo: install
+# Blender for the FBX/Alembic exports and the Blender import tests: its own venv in the user's
+# cache folder (bpy 5.0 needs numpy<2); skipped when it is there and works.
+blender: $(VENV)/.installed
+	$(VENV)/bin/textmesh4d blender install
+
+# the demo ends with `textmesh4d view RUN/animation.glb`, which serves the viewer's packages
+demo: install viewer
 	$(VENV)/bin/textmesh4d demo
 
-test: install-dev viewer browser
+test: install-dev viewer browser blender
 	$(PY) -m pytest -n 2 --dist loadgroup -q
 
 lint: install-dev
