@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 
 import numpy as np
@@ -128,15 +129,22 @@ def test_presets():
         get_preset("fast")
 
 
-def test_clip_score_matches_the_reference_preprocessing(tmp_path):
-    from transformers import CLIPImageProcessor
+def reference_clip_processor(folder):
+    """transformers' own CLIP image processor: the PIL one (its name in transformers 5; the
+    default class needs torchvision)."""
+    import transformers
 
+    cls = getattr(transformers, "CLIPImageProcessorPil", None) or transformers.CLIPImageProcessor
+    return cls.from_pretrained(folder)
+
+
+def test_clip_score_matches_the_reference_preprocessing(tmp_path):
     folder = save_tiny_clip(tmp_path / "clip")
     scorer = CLIPScorer.load(CLIPScoreConfig(model=str(folder)))
     assert scorer.random_weights
     images = torch.rand(3, 32, 32, 3, generator=torch.Generator().manual_seed(4))
     ours = scorer.scores(images, "a corgi")
-    processor = CLIPImageProcessor.from_pretrained(folder)
+    processor = reference_clip_processor(folder)
     pixels = processor(
         list(images.numpy()),
         do_rescale=False,
@@ -154,6 +162,49 @@ def test_clip_score_matches_the_reference_preprocessing(tmp_path):
     run = scorer.score_run(images.reshape(3, 1, 32, 32, 3).expand(3, 2, 32, 32, 3), "a corgi")
     assert run["clip_score"] == pytest.approx(float(ours.mean()), rel=1e-5)
     assert np.allclose(run["per_view"], ours.numpy(), atol=1e-4) and len(run["per_frame"]) == 2
+
+
+@pytest.mark.parametrize("shape", [(45, 61), (61, 45), (20, 27), (300, 224)])
+def test_clip_resize_and_crop_match_the_reference_processor(tmp_path, shape):
+    """Our torch resize (short side, bicubic, antialiased), center crop and normalization give
+    the pixels of transformers' processor (PIL) on a smooth image, down- and upsampled. PIL
+    rounds to 8 bits after each of its two passes (≤ 0.5 level each, the second pass's taps
+    summing to ≤ 1.2 in absolute value): ≤ 1.1 levels apart, bounded here by 1.5."""
+    folder = save_tiny_clip(tmp_path / "clip")
+    scorer = CLIPScorer.load(CLIPScoreConfig(model=str(folder)))
+    h, w = shape
+    y, x = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    smooth = torch.stack(
+        [0.5 + 0.4 * torch.sin(6 * x + 3 * y), 0.5 + 0.4 * torch.cos(5 * y), x * y], -1
+    )
+    image = (smooth * 255).round().to(torch.uint8)
+    ours = scorer.preprocess(image[None].float() / 255)
+    theirs = reference_clip_processor(folder)(images=[image.numpy()], return_tensors="pt")
+    assert ours.shape == theirs.pixel_values.shape == (1, 3, 32, 32)
+    levels = (ours - theirs.pixel_values).abs() * scorer.std[:, None, None] * 255
+    assert float(levels.max()) <= 1.5 and float(levels.mean()) <= 0.5
+
+
+def test_loading_the_clip_scorer_prints_no_library_warning(tmp_path):
+    """A fresh process (transformers warns once per process) loads and runs the scorer: no
+    warning about CLIPImageProcessor needing torchvision, nor any other, on stderr."""
+    import subprocess
+    import sys
+
+    folder = save_tiny_clip(tmp_path / "clip")
+    code = (
+        "import torch, warnings; warnings.simplefilter('always');"
+        "from textmesh4d.guidance.clip_score import CLIPScorer, CLIPScoreConfig;"
+        f"s = CLIPScorer.load(CLIPScoreConfig(model={str(folder)!r}));"
+        "print(float(s.scores(torch.rand(1, 40, 48, 3), 'a corgi')[0]))"
+    )
+    env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    float(done.stdout.strip())  # it scored
+    assert "torchvision" not in done.stderr and "warn" not in done.stderr.lower(), done.stderr
 
 
 def test_cpu_tiny_configs_override_like_any_config():

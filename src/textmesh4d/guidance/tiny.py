@@ -265,15 +265,29 @@ def tiny_clip(seed: int = 0):
 
 def save_tiny_clip(folder: str | Path, seed: int = 0, force: bool = False) -> Path:
     """Write a tiny random CLIP (model, tokenizer, image processor) as one transformers folder."""
-    from transformers import CLIPImageProcessor
+    from textmesh4d.guidance.clip_score import CLIP_MEAN, CLIP_STD
 
     model, tokenizer = tiny_clip(seed)
+    # the image processor's config as transformers writes it (building the processor itself
+    # warns without torchvision)
+    processor = {
+        "image_processor_type": "CLIPImageProcessor",
+        "size": {"shortest_edge": 32},
+        "crop_size": {"height": 32, "width": 32},
+        "do_resize": True,
+        "do_center_crop": True,
+        "do_rescale": True,
+        "rescale_factor": 1 / 255,
+        "do_normalize": True,
+        "do_convert_rgb": True,
+        "resample": 3,
+        "image_mean": list(CLIP_MEAN),
+        "image_std": list(CLIP_STD),
+    }
     with atomic_dir(folder, force=force) as tmp:
         model.save_pretrained(tmp)
         tokenizer.save_pretrained(tmp)
-        CLIPImageProcessor(
-            size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32}
-        ).save_pretrained(tmp)
+        (tmp / "preprocessor_config.json").write_text(json.dumps(processor, indent=2) + "\n")
         (tmp / RANDOM_WEIGHTS_MARKER).write_text(
             json.dumps({"random_weights": True, "seed": seed}) + "\n"
         )
