@@ -134,7 +134,7 @@ def test_bad_inputs_get_one_line_errors():
     with pytest.raises(ConfigError, match=r"bones=0 is out of range"):
         decompose(rest, frames, faces, RigConfig(bones=0))
     with pytest.raises(ConfigError, match="unknown format"):
-        apply_overrides(ExportConfig(), ["formats=[glb,fbx]"]).check()
+        apply_overrides(ExportConfig(), ["formats=[glb,blend]"]).check()
 
 
 def test_quaternions_match_the_rotations():
@@ -289,11 +289,18 @@ def test_rig_command_from_a_run_directory(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("rig: 4 bones (of 4 asked), 4 influences, 5 frames")
     assert lines[1].startswith("error: RMSE ") and "of the bounding-box diagonal" in lines[1]
-    summary = json.loads((out.parent / "rig.json").read_text())
+    summary = json.loads((out.parent / "bird.json").read_text())  # named after OUT
     assert summary["bones"] == 4 and summary["error"]["rmse"] < 1e-3 and summary["frames"] == 5
+    assert lines[2] == f"wrote {out} and {out.parent / 'bird.json'}"
+    # a second rig into the same folder has its own report
+    second = out.with_name("bird 2.glb")
+    assert main(["rig", str(run), "--out", str(second), "--bones", "2", "--iterations", "5"]) == 0
+    assert json.loads((out.parent / "bird 2.json").read_text())["bones"] == 2
+    assert json.loads((out.parent / "bird.json").read_text()) == summary
+    capsys.readouterr()
     back = read_skinned_glb(out)
     assert back["fps"] == 10.0 and back["rotations"].shape == (5, 5, 3, 3)
-    # the same again needs --force; --json prints rig.json
+    # the same again needs --force; --json prints the report
     assert main(["rig", str(run), "--out", str(out), "--bones", "2", "--iterations", "5"]) == 2
     assert "exists" in capsys.readouterr().err
     usd = tmp_path / "bird.usda"

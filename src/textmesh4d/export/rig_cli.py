@@ -2,7 +2,8 @@
 
 INPUT is a run directory (its ``animation.glb``, ``animation.usd`` or ``animation_obj/``),
 an animated GLB, a USD file or a folder of OBJ frames; OUT's extension picks the format.
-The decomposition's sizes and errors are printed and written to ``rig.json`` beside OUT.
+The decomposition's sizes and errors are printed and written to ``OUT_STEM.json`` beside
+OUT (``character.glb`` → ``character.json``), so several rigs can share a folder.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ RUN_ANIMATIONS = (
 )
 """What the rig reads from a run directory, first found first."""
 OUTPUT_SUFFIXES = (".glb", ".usd", ".usda", ".usdc")
+
+
+def summary_path_for(out: Path) -> Path:
+    """Where the rig's report goes: named after OUT, beside it."""
+    return out.with_name(f"{out.stem}.json")
 
 
 def load_rig_input(path: Path):
@@ -72,7 +78,10 @@ def rig_command(
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
     json_output: Annotated[
-        bool, typer.Option("--json", help="Print rig.json's contents instead of the summary.")
+        bool,
+        typer.Option(
+            "--json", help="Print the report's contents (OUT_STEM.json) instead of the summary."
+        ),
     ] = False,
 ) -> None:
     """Decompose a 4D mesh into bones and write it as a skinned GLB or a UsdSkel animation."""
@@ -90,7 +99,7 @@ def rig_command(
     given["threads"] = threads
     config = dataclasses.replace(RigConfig(), **{k: v for k, v in given.items() if v is not None})
     validate(config)
-    summary_path = out.parent / "rig.json"
+    summary_path = summary_path_for(out)
     for path in (out, summary_path):
         check_writable(path, force)
     sequence = load_rig_input(input)
