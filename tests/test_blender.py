@@ -111,6 +111,7 @@ def test_morph_and_cache_formats_give_every_frame(written, fmt):
         name = glb_animations(files["glb"])[0]
         assert clip["action"].split("|")[-1] == name  # FBX's take is Key|<name>
         assert [tuple(s) for s in report["images"]] == [tuple(mesh.texture.shape[1::-1])]
+        assert len(report["color_attributes"]) == 1  # the vertex colors
     else:
         assert report["motion"] == "cache"
 
@@ -132,6 +133,7 @@ def test_skinned_formats_within_the_rigs_error(written, fmt):
     assert worst <= bound, f"{fmt}: {worst / diagonal:.4g} vs the rig's {rig['error']['max']:.4g}"
     if fmt == "fbx":
         assert [tuple(s) for s in report["images"]] == [tuple(seq.mesh.texture.shape[1::-1])]
+        assert len(report["color_attributes"]) == 1
 
 
 def test_fps_sets_the_output_rate(tmp_path, blender, written):
@@ -202,6 +204,10 @@ def test_fbx_without_blender_is_one_line_before_any_work(no_blender, tmp_path, c
     with pytest.raises(BlenderNotFoundError, match="--blender PATH"):
         validate(ExportConfig(formats=("glb", "abc")))  # a run stops at its config
     validate(ExportConfig(formats=("glb",)))  # no Blender needed without fbx/abc
+    run = tmp_path / "run"
+    args = ["generate", "a flag", "--preset", "cpu-tiny", "--out", str(run)]
+    assert main([*args, "--set", "export.formats=glb,fbx"]) == 2
+    assert "textmesh4d blender install" in one_error_line(capsys) and not run.exists()
     src = tmp_path / "a.glb"
     write_all(twisting_cube(3), tmp_path, formats=("glb",), stem="a")
     assert main(["convert", str(src), str(tmp_path / "a.fbx")]) == 2

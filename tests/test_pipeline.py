@@ -155,7 +155,7 @@ def test_overrides_seed_and_frames_resolve_into_the_config():
     [
         (["--set", "static.optim.stepz=3"], "unknown config key static.optim.stepz"),
         (["--set", "static.optim.steps=-3"], "out of range"),
-        (["--set", "export.formats=glb,fbx"], "unknown format 'fbx'"),
+        (["--set", "export.formats=glb,blend"], "unknown format 'blend'"),
         (["--preset", "huge"], "unknown preset"),
         (["--frames", "0"], "out of range"),
     ],

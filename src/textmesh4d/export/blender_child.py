@@ -202,6 +202,7 @@ def sample(job: dict) -> dict:
         "images": images,
         "motion": kind,
         "vertices": len(obj.data.vertices),
+        "color_attributes": [a.name for a in obj.data.color_attributes],
         "vertex_groups": len(obj.vertex_groups),
         "weighted_groups": len(
             {g.group for v in obj.data.vertices for g in v.groups if g.weight > 0}
