@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from test_export_formats import twisting_cube
+from test_export_formats import khronos_validate, twisting_cube
 from textmesh4d.cli import main
 from textmesh4d.config import validate
 from textmesh4d.errors import BlenderError, BlenderNotFoundError
 from textmesh4d.export import write_all
-from textmesh4d.export.blender import ENV, find_blender, run_jobs
+from textmesh4d.export.blender import ENV, blender_exports, find_blender, run_jobs
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.pipeline import ExportConfig
 
@@ -134,6 +134,81 @@ def test_skinned_formats_within_the_rigs_error(written, fmt):
     if fmt == "fbx":
         assert [tuple(s) for s in report["images"]] == [tuple(seq.mesh.texture.shape[1::-1])]
         assert len(report["color_attributes"]) == 1
+
+
+def with_reversed_clip(src: Path, dst: Path, name: str = "reverse") -> Path:
+    """``src`` with a second animation ``name``: every sampler of the first with its keyframe
+    values in reverse order (a second clip playing the frames backwards)."""
+    data = src.read_bytes()
+    (json_length,) = struct.unpack("<I", data[12:16])
+    doc = json.loads(data[20 : 20 + json_length])
+    blob = bytearray(data[28 + json_length :])
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}
+    samplers = []
+    for sampler in doc["animations"][0]["samplers"]:
+        acc = doc["accessors"][sampler["output"]]
+        start = doc["bufferViews"][acc["bufferView"]].get("byteOffset", 0) + acc.get(
+            "byteOffset", 0
+        )
+        values = np.frombuffer(bytes(blob), np.float32, acc["count"] * width[acc["type"]], start)
+        keys = doc["accessors"][sampler["input"]]["count"]
+        reversed_bytes = values.reshape(keys, -1)[::-1].tobytes()
+        doc["bufferViews"].append(
+            {"buffer": 0, "byteOffset": len(blob), "byteLength": len(reversed_bytes)}
+        )
+        blob += reversed_bytes
+        doc["accessors"].append(
+            {"bufferView": len(doc["bufferViews"]) - 1}
+            | {k: v for k, v in acc.items() if k in ("componentType", "count", "type")}
+        )
+        samplers.append({**sampler, "output": len(doc["accessors"]) - 1})
+    channels = doc["animations"][0]["channels"]
+    doc["animations"].append({"name": name, "samplers": samplers, "channels": channels})
+    doc["buffers"][0]["byteLength"] = len(blob)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    chunks += struct.pack("<II", len(blob), 0x004E4942) + bytes(blob)
+    dst.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
+    return dst
+
+
+def test_two_clips_make_two_takes_and_two_caches(tmp_path, blender, written):
+    """A GLB with two animations (the frames, and the frames backwards): the shape-key FBX
+    and the rig's FBX have a take per clip, the Alembic a file per clip, each giving its
+    clip's frames in Blender, named after it."""
+    seq, files, rig, _ = written
+    morph = with_reversed_clip(files["glb"], tmp_path / "two.glb")
+    skinned = with_reversed_clip(files["glb-skinned"], tmp_path / "two_skinned.glb")
+    assert [r["errors"] for r in khronos_validate([morph, skinned])] == [0, 0]
+    pairs = [(morph, tmp_path / "two.fbx"), (skinned, tmp_path / "rig.fbx")]
+    pairs.append((morph, tmp_path / "two.abc"))
+    written_files = blender_exports(pairs, blender=blender)
+    caches = [tmp_path / "two_animation.abc", tmp_path / "two_reverse.abc"]
+    assert written_files == [[tmp_path / "two.fbx"], [tmp_path / "rig.fbx"], caches]
+    sources = [morph, skinned, tmp_path / "two.fbx", tmp_path / "rig.fbx", *caches]
+    jobs = [
+        {"op": "sample", "src": str(p), "fps": seq.fps, "out": str(tmp_path / f"{i}.npz")}
+        for i, p in enumerate(sources)
+    ]
+    reports = run_jobs(jobs, blender)
+    ref = seq.world_frames().numpy()
+    expected = {"animation": ref, "reverse": ref[::-1]}
+    diagonal = rig["error"]["diagonal"]
+    for source, job, report in zip(sources, jobs, reports):
+        arrays = np.load(job["out"])
+        skin = "skinned" in source.name or source.name == "rig.fbx"
+        bound = (rig["error"]["max"] + SKIN_MARGIN if skin else MORPH_TOLERANCE) * diagonal
+        if source.suffix == ".abc":
+            (clip,) = report["clips"]
+            names = [source.stem.removeprefix("two_")]
+        else:
+            names = [c["name"] for c in report["clips"]]
+            assert sorted(names) == ["animation", "reverse"], source
+        for name, clip in zip(names, report["clips"]):
+            assert clip["frames"] == seq.num_frames
+            _, worst = match(arrays[clip["key"]], expected[name])
+            assert worst <= bound, (source.name, name, worst / diagonal)
 
 
 def test_fps_sets_the_output_rate(tmp_path, blender, written):

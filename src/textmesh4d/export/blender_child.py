@@ -51,15 +51,19 @@ def set_rate(scene, fps: float) -> None:
     scene.render.fps_base = whole / fps
 
 
-def glb_fps(path: str) -> float | None:
-    """The rate a textmesh4d GLB records in ``mesh.extras.textmesh4d.fps``, or None."""
+def glb_json(path: str) -> dict:
+    """The JSON chunk of a binary glTF file."""
     with open(path, "rb") as f:
         head = f.read(20)
         if len(head) < 20 or head[:4] != b"glTF":
             raise JobError(f"{path}: not a binary glTF file")
         length, kind = struct.unpack("<II", head[12:20])
-        doc = json.loads(f.read(length)) if kind == 0x4E4F534A else {}
-    for mesh in doc.get("meshes", []):
+        return json.loads(f.read(length)) if kind == 0x4E4F534A else {}
+
+
+def glb_fps(path: str) -> float | None:
+    """The rate a textmesh4d GLB records in ``mesh.extras.textmesh4d.fps``, or None."""
+    for mesh in glb_json(path).get("meshes", []):
         fps = mesh.get("extras", {}).get("textmesh4d", {}).get("fps")
         if fps:
             return float(fps)
@@ -107,9 +111,18 @@ def animated_id(obj: bpy.types.Object):
     return None
 
 
-def clips(holder) -> list[tuple[str, bpy.types.Action | None]]:
+def clips(holder, order: list[str] | None = None) -> list[tuple[str, bpy.types.Action | None]]:
     """(name, action) of every animation of ``holder``: its NLA tracks' actions, or the
-    active action; the scene's range alone (name "") when the motion is a cache."""
+    active action, in the order of the names ``order`` (a GLB's animations) where given;
+    the scene's range alone (name "") when the motion is a cache."""
+    found = _clips(holder)
+    if order:
+        rank = {name: i for i, name in enumerate(order)}
+        found.sort(key=lambda clip: rank.get(clip[0], len(rank)))
+    return found
+
+
+def _clips(holder) -> list[tuple[str, bpy.types.Action | None]]:
     if holder is None:
         return [("", None)]
     data = holder.animation_data
@@ -120,7 +133,11 @@ def clips(holder) -> list[tuple[str, bpy.types.Action | None]]:
                 if strip.action is not None and strip.action not in [a for _, a in found]:
                     found.append((track.name, strip.action))
         if not found and data.action is not None:
-            found.append((data.action.name, data.action))
+            # FBX's importer plays one take and keeps the others as actions named like it,
+            # "<object>|<take>"
+            prefix = data.action.name.rpartition("|")[0]
+            takes = [a for a in bpy.data.actions if prefix and a.name.rpartition("|")[0] == prefix]
+            found = [(a.name.rpartition("|")[2], a) for a in takes or [data.action]]
     if not found:
         raise JobError("the file's mesh has no animation")
     return found
@@ -164,7 +181,8 @@ def sample(job: dict) -> dict:
         raise JobError(f"{src}: {len(others) + 1} meshes; one is expected")
     holder = animated_id(obj)
     arrays, report = {}, []
-    for name, action in clips(holder):
+    order = [a.get("name", "") for a in glb_json(src).get("animations", [])] if glb else None
+    for name, action in clips(holder, order):
         start, end = play(holder, action, scene)
         frames = []
         for frame in range(start, end + 1):
@@ -236,6 +254,37 @@ def texture_to_base_color(obj) -> None:
             )
 
 
+def shape_key_takes(obj, key, animations, scene) -> None:
+    """Set the scene up so that the FBX exporter writes one take per shape-key clip.
+
+    The exporter makes a take of each NLA strip of an object, baking the whole scene over
+    the strip's frames (shape keys included), and knows no shape-key actions. So the clips
+    play one after another on the shape keys' NLA (each strip moved to its own frames,
+    nothing outside them), and the mesh object gets one strip per clip over those frames,
+    named after the clip (an action keying the object's own location, which stays put).
+    """
+    data = key.animation_data
+    data.action = None
+    obj.animation_data_create()
+    start = 0
+    for name, action in animations:
+        first, last = (int(round(f)) for f in action.frame_range)
+        track, strip = next((t, s) for t in data.nla_tracks for s in t.strips if s.action == action)
+        track.mute = False
+        strip.extrapolation = "NOTHING"
+        strip.frame_start_ui = start  # moves the strip, keeping its length
+        marker = bpy.data.actions.new(f"{name}_take")
+        obj.animation_data.action = marker
+        for frame in (start, start + last - first):
+            obj.keyframe_insert("location", frame=frame)
+        obj.animation_data.action = None
+        track = obj.animation_data.nla_tracks.new()
+        track.name = name
+        track.strips.new(name, start, marker)
+        start += last - first + 2  # a frame between clips
+    scene.frame_start, scene.frame_end = 0, start - 2
+
+
 def export(job: dict) -> dict:
     src, out, fmt = job["src"], job["out"], job["format"]
     scene = fresh_scene(glb_fps(src) or 24.0)
@@ -244,16 +293,21 @@ def export(job: dict) -> dict:
     set_rate(scene, fps)  # the frames stay, their rate is the output's
     (obj, *others) = meshes()
     holder = animated_id(obj)
-    animations = clips(holder)
+    animations = clips(holder, [a.get("name", "") for a in glb_json(src).get("animations", [])])
     # only the character: not the importer's bone shapes
     for other in bpy.context.scene.objects:
         other.select_set(other == obj or other == holder)
+    if holder is None:
+        scene.frame_start = scene.frame_end = 0  # a still mesh
     written = []
     if fmt == "fbx":
         armature = holder is not None and holder.__class__.__name__ == "Object"
-        start, end = play(holder, animations[0][1], scene)
-        scene.frame_start, scene.frame_end = start, end
-        if not armature:
+        takes = not armature and holder is not None and len(animations) > 1
+        if takes:
+            shape_key_takes(obj, holder, animations, scene)
+        else:
+            start, end = play(holder, animations[0][1], scene)
+            scene.frame_start, scene.frame_end = start, end
             scene.name = animations[0][0]  # the take of the scene's timeline is named after it
         texture_to_base_color(obj)
         with tempfile.TemporaryDirectory() as tmp:
@@ -266,7 +320,7 @@ def export(job: dict) -> dict:
                 add_leaf_bones=False,
                 bake_anim=True,
                 bake_anim_use_all_actions=armature,
-                bake_anim_use_nla_strips=False,
+                bake_anim_use_nla_strips=takes,
                 bake_anim_force_startend_keying=True,
                 bake_anim_simplify_factor=0.0,
                 use_armature_deform_only=True,
