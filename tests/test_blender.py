@@ -20,7 +20,7 @@ from textmesh4d.cli import main
 from textmesh4d.config import validate
 from textmesh4d.errors import BlenderError, BlenderNotFoundError
 from textmesh4d.export import write_all
-from textmesh4d.export.blender import ENV, blender_exports, find_blender, run_jobs
+from textmesh4d.export.blender import ENV, blender_exports, find_blender, run_jobs, sidecar_dir
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.pipeline import ExportConfig
 
@@ -77,17 +77,19 @@ def written(tmp_path_factory, blender):
     rig = json.loads((folder / "animation_rig.json").read_text())
     morph_fbx = folder / "morph.fbx"
     assert main(["convert", str(paths["glb"]), str(morph_fbx)]) == 0
-    files = {**paths, "fbx-morph": morph_fbx}
+    usd_abc = folder / "from usd.abc"  # any readable 4D mesh goes to Blender as a morph GLB
+    assert main(["convert", str(paths["usd"]), str(usd_abc)]) == 0
+    files = {**paths, "fbx-morph": morph_fbx, "abc-from-usd": usd_abc}
     jobs = [
         {"op": "sample", "src": str(files[k]), "fps": seq.fps, "out": str(folder / f"{k}.npz")}
-        for k in ("glb", "glb-skinned", "usd", "fbx", "fbx-morph", "abc")
+        for k in ("glb", "glb-skinned", "usd", "fbx", "fbx-morph", "abc", "abc-from-usd")
     ]
     results = run_jobs(jobs, blender)
     samples = {job["src"]: (res, np.load(job["out"])) for job, res in zip(jobs, results)}
     return seq, files, rig, {k: samples[str(p)] for k, p in files.items() if str(p) in samples}
 
 
-@pytest.mark.parametrize("fmt", ["glb", "usd", "fbx-morph", "abc"])
+@pytest.mark.parametrize("fmt", ["glb", "usd", "fbx-morph", "abc", "abc-from-usd"])
 def test_morph_and_cache_formats_give_every_frame(written, fmt):
     seq, files, _, samples = written
     ref = seq.world_frames().numpy()
@@ -255,6 +257,20 @@ def test_blender_check_says_what_and_how(blender, capsys):
     assert line == (
         f"Blender {blender.version} (Python with bpy) at {blender.path}, found by {blender.source}"
     )
+
+
+def test_blender_install_skips_a_working_sidecar(blender, capsys):
+    if blender.source != "sidecar":
+        pytest.skip(f"Blender comes from {blender.source}, not the sidecar")
+    marker = sidecar_dir() / ".installed"
+    before = marker.stat().st_mtime_ns
+    assert main(["blender", "install"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == [
+        f"sidecar: {sidecar_dir()}",
+        f"Blender {blender.version} (Python with bpy) at {blender.path}, found by sidecar",
+    ]
+    assert marker.stat().st_mtime_ns == before  # nothing was installed again
 
 
 # ----------------------------------------------------------------------------- bad input
