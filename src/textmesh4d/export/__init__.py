@@ -9,6 +9,7 @@ Public API::
     convert_sequence("frames_obj/", "animation.glb")   # any readable format → any format
     rig = rig_sequence(seq, RigConfig(bones=16))       # bones + skin weights (Dem Bones)
     write_skinned_glb(seq, rig, "rig.glb"); write_usd_skel(seq, rig, "rig.usda")
+    blender_export("animation.glb", "animation.fbx")  # FBX / Alembic by Blender (its own venv)
     with serve("out/") as server: print(server.url)    # the browser viewer
 """
 
@@ -39,6 +40,8 @@ _EXPORTS = {
     "read_skinned_glb": "gltf_skin",
     "write_usd_skel": "usd_skel",
     "read_usd_skel": "usd_skel",
+    "find_blender": "blender",
+    "blender_export": "blender",
     "ViewerServer": "viewer_server",
     "serve": "viewer_server",
 }
