@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import sys
 import tempfile
@@ -292,6 +293,8 @@ def export(job: dict) -> dict:
     fps = job.get("fps") or scene.render.fps / scene.render.fps_base
     set_rate(scene, fps)  # the frames stay, their rate is the output's
     (obj, *others) = meshes()
+    if others:
+        raise JobError(f"{src}: {len(others) + 1} meshes; one is expected")
     holder = animated_id(obj)
     animations = clips(holder, [a.get("name", "") for a in glb_json(src).get("animations", [])])
     # only the character: not the importer's bone shapes
@@ -329,7 +332,8 @@ def export(job: dict) -> dict:
     elif fmt == "abc":
         stem, ext = os.path.splitext(out)
         for name, action in animations:
-            path = out if len(animations) == 1 else f"{stem}_{name}{ext}"
+            safe = re.sub(r"[^\w.-]+", "_", name)  # a clip's name as a file name
+            path = out if len(animations) == 1 else f"{stem}_{safe}{ext}"
             start, end = play(holder, action, scene)
             bpy.ops.wm.alembic_export(
                 filepath=path,
