@@ -24,6 +24,9 @@ from textmesh4d.export.blender import ENV, blender_exports, find_blender, run_jo
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.pipeline import ExportConfig
 
+# one worker runs them all, so the files are written and sampled in Blender once
+pytestmark = pytest.mark.xdist_group("blender")
+
 MORPH_TOLERANCE = 1e-5
 """Morph and cache formats: worst vertex error as a fraction of the bounding-box diagonal
 (float32 storage gives ~1e-7 of it)."""
