@@ -61,3 +61,11 @@ class RunInterrupted(TextMesh4DError):
     """A run was interrupted (Ctrl-C, SIGINT) between two checkpoints; resume continues it."""
 
     exit_code: int = 130
+
+
+class BlenderNotFoundError(ExportError):
+    """The FBX and Alembic exports need Blender, and none was found or the one given is not one."""
+
+
+class BlenderError(ExportError):
+    """Blender (the child process writing or reading FBX, Alembic...) reported a failure."""
