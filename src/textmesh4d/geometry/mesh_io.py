@@ -1,7 +1,7 @@
 """Reading and writing meshes: :func:`load_mesh` and :func:`save_obj`.
 
 :func:`load_mesh` reads any file trimesh reads (OBJ, PLY, STL, OFF, GLB/glTF) into a
-:class:`~textmesh4d.geometry.mesh.Mesh` with welded positions and face-varying UVs, so that
+:class:`~textmesh4d.geometry.mesh_core.Mesh` with welded positions and face-varying UVs, so that
 UV seams do not cut the surface. OBJ files are parsed here (:func:`_read_obj`: ``v``/``vt``/
 ``f v/vt`` are face-varying already, and trimesh's loader cannot keep them so); the other
 formats store one UV per vertex and are split at seams, so their vertices are welded by
@@ -29,7 +29,7 @@ import torch
 
 from textmesh4d.errors import MeshError
 from textmesh4d.fileio import check_writable, write_bytes, write_text
-from textmesh4d.geometry.mesh import Mesh, normalize_mesh
+from textmesh4d.geometry.mesh_core import Mesh, normalize_mesh
 from textmesh4d.geometry.mesh_repair import _Raw, build_mesh
 
 # An OBJ index that points before the first element (0, or too negative): fails validation.

@@ -1,5 +1,5 @@
 """Validation and repair of a mesh as read from a file (:class:`_Raw`) into a
-:class:`~textmesh4d.geometry.mesh.Mesh`, for :func:`~textmesh4d.geometry.mesh_io.load_mesh`.
+:class:`~textmesh4d.geometry.mesh_core.Mesh`, for :func:`~textmesh4d.geometry.mesh_io.load_mesh`.
 
 Validation (raised as :class:`~textmesh4d.errors.MeshError` with a one-line message): no
 faces (a point cloud), NaN/Inf coordinates on used vertices, vertex or UV indices out of
@@ -7,7 +7,7 @@ range, coordinates beyond float32. (A missing file, a folder or an unreadable or
 unsupported file fails in the reader.)
 
 Repairs (done when ``process=True``, in this order, each counted in
-:class:`~textmesh4d.geometry.mesh.MeshReport`):
+:class:`~textmesh4d.geometry.mesh_core.MeshReport`):
 
 1. vertices with identical positions are merged (expected for STL and seam-split formats,
    so counted without a warning);
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from textmesh4d.errors import MeshError
-from textmesh4d.geometry.mesh import Mesh, MeshReport
+from textmesh4d.geometry.mesh_core import Mesh, MeshReport
 
 # Relative area below which a face counts as zero-area: 1e-12 · (bounding-box diagonal)².
 _ZERO_AREA = 1e-12
