@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from textmesh4d.errors import ExportError
-from textmesh4d.export.gltf import (
+from textmesh4d.export.gltf_core import (
     CANONICAL_INDEX,
     _Builder,
     _Glb,
