@@ -6,6 +6,8 @@ Public API::
     seq = MeshSequence(mesh, frames, fps=24.0)        # frames (L,V,3) in the mesh's units
     paths = write_all(seq, "out/", force=False)        # {"glb": out/animation.glb, ...}
     back = read_sequence(paths["glb"])                 # user units, seams welded back
+    clips = MeshClips({"walk": seq, "jump": seq2})     # named clips of one mesh
+    write_all(clips, "out/")                           # one GLB, an animation per clip
     convert_sequence("frames_obj/", "animation.glb")   # any readable format → any format
     rig = rig_sequence(seq, RigConfig(bones=16))       # bones + skin weights (Dem Bones)
     write_skinned_glb(seq, rig, "rig.glb"); write_usd_skel(seq, rig, "rig.usda")
@@ -18,6 +20,10 @@ from textmesh4d.lazy import lazy_exports
 
 _EXPORTS = {
     "MeshSequence": "sequence",
+    "MeshClips": "clips",
+    "read_glb_clips": "gltf",
+    "read_clips": "convert",
+    "rig_clips": "rig",
     "write_glb": "gltf",
     "read_glb": "gltf",
     "write_usd": "usd",

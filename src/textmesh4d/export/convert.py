@@ -15,6 +15,11 @@ format             path                                        read back
 The two rig formats (:mod:`.rig`) share one skinning decomposition, whose sizes and
 errors go to ``<stem>_rig.json``; they are not in :data:`FORMATS`, so only a caller that
 names them writes them.
+
+Several clips (:class:`~textmesh4d.export.clips.MeshClips`): the GLB, the rig formats and
+the rig JSON are shared (one GLB with an animation per clip, one skeleton and skin), the
+other formats are written per clip with stem ``<stem>_<clip>`` (``animation_walk.usd``,
+``animation_walk.gif`` …). One clip writes the names of the table.
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from textmesh4d.errors import ExportError
-from textmesh4d.export.gltf import read_glb, write_glb
+from textmesh4d.export.clips import MeshClips
+from textmesh4d.export.gltf import read_glb, read_glb_clips, write_glb
 from textmesh4d.export.obj_sequence import read_obj_sequence, write_obj_sequence
 from textmesh4d.export.sequence import MeshSequence
 from textmesh4d.export.usd import USD_SUFFIXES, read_usd, texture_path, write_usd
@@ -35,6 +41,8 @@ if TYPE_CHECKING:  # the renderer loads only when a preview is written, Dem Bone
     from textmesh4d.export.rig import RigConfig
 
 FORMATS = ("glb", "usd", "obj", "mp4", "gif", "png")
+SHARED_FORMATS = ("glb", "glb-skinned", "usd-skel")
+"""Formats that hold every clip in one file; the others are written once per clip."""
 """The formats :func:`write_all` writes by default, in the order it writes them."""
 RIG_FORMATS = ("glb-skinned", "usd-skel")
 """The rig exports (skinning decomposition, :mod:`.rig`): written only when named."""
@@ -75,6 +83,15 @@ def read_sequence(path: str | Path) -> MeshSequence:
     raise ExportError(f"{path}: cannot read {suffix or 'this'} files; give {READABLE}")
 
 
+def read_clips(path: str | Path) -> MeshClips:
+    """Read every clip of a .glb (:func:`~textmesh4d.export.gltf.read_glb_clips`); other
+    formats hold one clip, read as :func:`read_sequence` reads it."""
+    path = Path(path)
+    if path.suffix.lower() == ".glb" and path.is_file():
+        return read_glb_clips(path)
+    return MeshClips.of(read_sequence(path))
+
+
 def write_sequence(sequence: MeshSequence, path: str | Path, *, force: bool = False) -> Path:
     """Write ``sequence`` in the format ``path`` names: .glb, .usd/.usdc/.usda, .mp4, .gif,
     .png (contact sheet), or a folder (no extension) of OBJ frames."""
@@ -110,12 +127,14 @@ def convert_sequence(
     check_writable(dst, force)  # before the (possibly long) read
     sequence = read_sequence(src)
     if fps is not None:
-        sequence = MeshSequence(sequence.mesh, sequence.frames, fps, sequence.normals)
+        sequence = MeshSequence(
+            sequence.mesh, sequence.frames, fps, sequence.normals, loop=sequence.loop
+        )
     return write_sequence(sequence, dst, force=force)
 
 
 def write_all(
-    sequence: MeshSequence,
+    animation: MeshSequence | MeshClips,
     folder: str | Path,
     *,
     formats: Sequence[str] = FORMATS,
@@ -124,12 +143,14 @@ def write_all(
     preview: PreviewConfig | None = None,
     rig: RigConfig | None = None,
 ) -> dict[str, Path]:
-    """Write ``sequence`` into ``folder`` in each of ``formats`` (see the module table).
+    """Write a sequence (or a set of clips) into ``folder`` in each of ``formats`` (see the
+    module table).
 
     Every output is checked before anything is written, so an existing file without
     ``force`` fails fast and leaves the folder as it was. The MP4 and GIF share one
     rendering pass; ``preview`` sets how previews are rendered; ``rig`` how the rig formats
-    decompose the motion (one decomposition for both). Returns {format: path}.
+    decompose the motion (one decomposition for both, over every clip's frames). Returns
+    {format: path}; with several clips the per-clip formats are keyed ``"usd:walk"`` ….
     """
     from textmesh4d.export.preview import write_contact_sheet, write_videos
 
@@ -139,48 +160,68 @@ def write_all(
         raise ExportError(
             f"unknown export format {unknown[0]!r}; choose from {', '.join(KNOWN_FORMATS)}"
         )
-    paths = {fmt: output_path(folder, fmt, stem) for fmt in KNOWN_FORMATS if fmt in formats}
-    textured = sequence.mesh.texture is not None
-    side_files = [texture_path(paths[f]) for f in ("usd", "usd-skel") if f in paths and textured]
+    clips = MeshClips.of(animation)
+    # clip name → (its files' stem, its key suffix in the returned dict)
+    per_clip = {name: (f"{stem}_{name}", f":{name}") for name in clips}
+    if clips.single:
+        per_clip = {name: (stem, "") for name in clips}
+    paths: dict[str, Path] = {}
+    for fmt in (f for f in KNOWN_FORMATS if f in formats):
+        if fmt in SHARED_FORMATS:
+            paths[fmt] = output_path(folder, fmt, stem)
+        else:
+            for clip_stem, key in per_clip.values():
+                paths[fmt + key] = output_path(folder, fmt, clip_stem)
+    textured = clips.mesh.texture is not None
+    usd_like = [k for k in paths if k.split(":")[0] in ("usd", "usd-skel")]
+    side_files = [texture_path(paths[k]) for k in usd_like if textured]
     if any(f in paths for f in RIG_FORMATS):
         side_files.append(folder / f"{stem}_rig.json")
-    for path in [*paths.values(), *side_files]:
+    every = [*paths.values(), *side_files]
+    if len(set(every)) != len(every):
+        raise ExportError("two exports would share a file name; rename the clips")
+    for path in every:
         check_writable(path, force)
     folder.mkdir(parents=True, exist_ok=True)
-    writers = {"glb": write_glb, "usd": write_usd, "obj": write_obj_sequence}
-    for fmt, path in paths.items():
-        if fmt in writers:
-            writers[fmt](sequence, path, force=force)
-    if "png" in paths:
-        write_contact_sheet(sequence, paths["png"], config=preview, force=force)
-    videos = [paths[f] for f in ("mp4", "gif") if f in paths]
-    if videos:
-        write_videos(sequence, videos, config=preview, force=force)
+    if "glb" in paths:
+        write_glb(animation, paths["glb"], force=force)
+    writers = {"usd": write_usd, "obj": write_obj_sequence}
+    for name, (_, key) in per_clip.items():
+        sequence = clips[name]
+        for fmt, writer in writers.items():
+            if fmt + key in paths:
+                writer(sequence, paths[fmt + key], force=force)
+        if "png" + key in paths:
+            write_contact_sheet(sequence, paths["png" + key], config=preview, force=force)
+        videos = [paths[f + key] for f in ("mp4", "gif") if f + key in paths]
+        if videos:
+            write_videos(sequence, videos, config=preview, force=force)
     rigged = {f: paths[f] for f in RIG_FORMATS if f in paths}
     if rigged:
-        write_rigs(sequence, rigged, rig, folder / f"{stem}_rig.json", force=force)
+        write_rigs(animation, rigged, rig, folder / f"{stem}_rig.json", force=force)
     return paths
 
 
 def write_rigs(
-    sequence: MeshSequence,
+    animation: MeshSequence | MeshClips,
     paths: dict[str, Path],
     config: RigConfig | None,
     summary: Path,
     *,
     force: bool = False,
 ):
-    """Decompose ``sequence`` once and write it in each rig format of ``paths``
-    (``glb-skinned``, ``usd-skel``) and its summary JSON at ``summary``; returns the rig."""
+    """Decompose ``animation`` once (every clip's frames together) and write it in each rig
+    format of ``paths`` (``glb-skinned``, ``usd-skel``) and its summary JSON at
+    ``summary`` (with the error per clip); returns the rig."""
     from textmesh4d.export.gltf_skin import write_skinned_glb
-    from textmesh4d.export.rig import rig_sequence, write_rig_json
+    from textmesh4d.export.rig import rig_clips, write_rig_json
     from textmesh4d.export.usd_skel import write_usd_skel
 
     for path in [*paths.values(), summary]:
         check_writable(path, force)
-    rig = rig_sequence(sequence, config)
+    rig = rig_clips(MeshClips.of(animation), config)
     writers = {"glb-skinned": write_skinned_glb, "usd-skel": write_usd_skel}
     for fmt, path in paths.items():
-        writers[fmt](sequence, rig, path, force=force)
+        writers[fmt](animation, rig, path, force=force)
     write_rig_json(rig, summary, {f: p.name for f, p in paths.items()})
     return rig

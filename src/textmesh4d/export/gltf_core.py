@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from textmesh4d.errors import ExportError
-from textmesh4d.export.sequence import texture_from_png, texture_to_png
+from textmesh4d.export.sequence import MeshSequence, texture_from_png, texture_to_png
 from textmesh4d.fileio import atomic_path
 from textmesh4d.geometry.mesh import Mesh
 
@@ -321,3 +321,26 @@ def _local_matrix(node: dict) -> np.ndarray:
     m[:3, :3] = r * np.asarray(node.get("scale", [1.0, 1.0, 1.0]))
     m[:3, 3] = node.get("translation", [0.0, 0.0, 0.0])
     return m
+
+
+def clip_extras(sequence: MeshSequence) -> dict:
+    """What ``extras.textmesh4d`` records of a clip: its fps, and ``loop`` when it loops."""
+    out: dict = {"fps": sequence.fps}
+    if sequence.loop:
+        out["loop"] = True
+    return out
+
+
+def clip_meta(doc: dict, index: int, times: np.ndarray) -> tuple[float, bool]:
+    """(fps, loop) of animation ``index``: from its ``extras.textmesh4d`` (several clips),
+    else for the first animation from the mesh's (one clip), else fps from the key times."""
+    ours = doc["animations"][index].get("extras", {}).get("textmesh4d")
+    if ours is None and index == 0:
+        meshes = [m.get("extras", {}).get("textmesh4d") for m in doc.get("meshes", [])]
+        ours = next((m for m in meshes if m), None)
+    ours = ours or {}
+    fps = ours.get("fps")
+    if not fps:
+        steps = np.diff(np.asarray(times, np.float64).reshape(-1))
+        fps = 1.0 / np.median(steps) if len(steps) and np.median(steps) > 0 else 24.0
+    return float(fps), bool(ours.get("loop", False))

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from textmesh4d.errors import ExportError
+from textmesh4d.export.clips import DEFAULT_CLIP, MeshClips, unique_clip_names
 from textmesh4d.export.gltf_core import (
     CANONICAL_INDEX,
     _Builder,
@@ -38,6 +39,8 @@ from textmesh4d.export.gltf_core import (
     _local_matrix,
     add_material,
     add_surface,
+    clip_extras,
+    clip_meta,
     split_seams,
     write_document,
 )
@@ -101,28 +104,51 @@ def joint_tracks(rig: Rig, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return centers + offset, trans, rotation_quaternions(rot)
 
 
-def write_skinned_glb(
-    sequence: MeshSequence, rig: Rig, path: str | Path, *, force: bool = False
-) -> Path:
-    """Write ``rig`` (solved from ``sequence``) as a skinned, animated GLB at ``path`` (atomic).
+def clip_keys(clips: MeshClips) -> dict[str, np.ndarray]:
+    """Clip name → (K,) index of the rig frame shown at each of its keyframes (the rig's
+    frames are every clip's, in order; a loop's last key is its frame 0 again)."""
+    out = {}
+    for name, start in clips.starts().items():
+        seq = clips[name]
+        out[name] = start + np.arange(seq.num_keys) % seq.num_frames
+    return out
 
-    ``sequence`` gives the mesh (faces, UVs, texture, colors), the fps and the offset; the
-    rig's rest and frames must be in its :meth:`MeshSequence.frame_positions` units
-    (:func:`~textmesh4d.export.rig.rig_sequence`). Raises OutputExistsError when ``path``
-    exists and not ``force``.
+
+def check_rig(clips: MeshClips, rig: Rig) -> None:
+    """ExportError unless ``rig`` was solved from the frames of all of ``clips``."""
+    if rig.rest.shape[0] != clips.first.num_vertices:
+        raise ExportError(
+            f"the rig has {rig.rest.shape[0]} vertices, the sequence {clips.first.num_vertices}"
+        )
+    if rig.num_frames != clips.num_frames:
+        raise ExportError(
+            f"the rig has {rig.num_frames} frames, the clips {clips.num_frames} "
+            "(a rig of several clips is solved from all their frames together)"
+        )
+
+
+def write_skinned_glb(
+    animation: MeshSequence | MeshClips, rig: Rig, path: str | Path, *, force: bool = False
+) -> Path:
+    """Write ``rig`` (solved from ``animation``) as a skinned, animated GLB at ``path`` (atomic).
+
+    ``animation`` (a sequence or a set of clips) gives the mesh (faces, UVs, texture,
+    colors), the fps and the offset; the rig's rest and frames must be in its
+    :meth:`MeshSequence.frame_positions` units (:func:`~textmesh4d.export.rig.rig_sequence`,
+    :func:`~textmesh4d.export.rig.rig_clips`: every clip's frames, in order). One skeleton
+    and one skin; one glTF animation per clip, named after it. Raises OutputExistsError
+    when ``path`` exists and not ``force``.
     """
     path = check_writable(path, force)
     if path.suffix.lower() != ".glb":
         raise ExportError(f"{path}: a skinned glTF binary must end in .glb")
-    mesh = sequence.mesh
-    if rig.rest.shape[0] != sequence.num_vertices:
-        raise ExportError(
-            f"the rig has {rig.rest.shape[0]} vertices, the sequence {sequence.num_vertices}"
-        )
-    offset = sequence.offset()
+    clips = MeshClips.of(animation)
+    check_rig(clips, rig)
+    first, mesh = clips.first, clips.mesh
+    offset = first.offset()
     split = split_seams(mesh)
     canon = split.canonical
-    num_bones, length = rig.num_bones, rig.num_frames
+    num_bones = rig.num_bones
     joints_count = num_bones + 1
     sets = -(-min(rig.max_influences, 8) // 4)
     bone_idx, weights = rig.influences(4 * sets)
@@ -140,29 +166,27 @@ def write_skinned_glb(
         attributes[f"JOINTS_{s}"] = b.array(joint, "VEC4", component)
         attributes[f"WEIGHTS_{s}"] = b.array(weights32[canon, cols], "VEC4")
 
-    centers, trans, quats = joint_tracks(rig, offset)
+    centers, trans, _ = joint_tracks(rig, offset)
+    rot = rig.rotations.numpy()
     ibm = np.tile(np.eye(4), (joints_count, 1, 1))
     ibm[1:, :3, 3] = -centers
+
     ibm_acc = b.array(
         ibm.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32), "MAT4", target=None
     )
-    times = (np.arange(length, dtype=np.float64) / sequence.fps).astype(np.float32)
-    time_acc = b.array(times, "SCALAR", target=None, bounds=True)
-
-    samplers, channels = [], []
-
-    def track(node: int, translation: np.ndarray, rotation: np.ndarray) -> None:
-        for values, kind, path_name in ((translation, "VEC3", "translation"),
-                                        (rotation, "VEC4", "rotation")):  # fmt: skip
-            out = b.array(values.astype(np.float32), kind, target=None)
-            samplers.append({"input": time_acc, "output": out, "interpolation": "LINEAR"})
-            channels.append(
-                {"sampler": len(samplers) - 1, "target": {"node": node, "path": path_name}}
-            )
-
-    track(1, np.zeros((length, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (length, 1)))
-    for j in range(num_bones):
-        track(2 + j, trans[:, j], quats[:, j])
+    animations = []
+    for name, keys in clip_keys(clips).items():
+        seq = clips[name]
+        time_acc = b.array(seq.key_times().astype(np.float32), "SCALAR", target=None, bounds=True)
+        quats = rotation_quaternions(rot[keys])  # per clip: the short way between its keys
+        length = len(keys)
+        tracks = [(1, np.zeros((length, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (length, 1)))]
+        tracks += [(2 + j, trans[keys, j], quats[:, j]) for j in range(num_bones)]
+        samplers, channels = _joint_channels(b, time_acc, tracks)
+        entry = {"name": name, "samplers": samplers, "channels": channels}
+        if not clips.single:
+            entry["extras"] = {"textmesh4d": clip_extras(seq)}
+        animations.append(entry)
 
     nodes = [
         {"name": "mesh", "mesh": 0, "skin": 0},
@@ -173,23 +197,14 @@ def write_skinned_glb(
         for j in range(num_bones)
     ]
     primitive = {"attributes": attributes, "indices": indices, "mode": 4, "material": 0}
+    ours = clip_extras(first) if clips.single else {"fps": first.fps, "clips": clips.names}
+    ours["rig"] = {"bones": num_bones, "rmse": rig.error.rmse, "max": rig.error.max}
     doc: dict = {
         "asset": {"version": "2.0", "generator": "textmesh4d"},
         "scene": 0,
         "scenes": [{"nodes": [0, 1]}],
         "nodes": nodes,
-        "meshes": [
-            {
-                "name": "mesh",
-                "primitives": [primitive],
-                "extras": {
-                    "textmesh4d": {
-                        "fps": sequence.fps,
-                        "rig": {"bones": num_bones, "rmse": rig.error.rmse, "max": rig.error.max},
-                    }
-                },
-            }
-        ],
+        "meshes": [{"name": "mesh", "primitives": [primitive], "extras": {"textmesh4d": ours}}],
         "skins": [
             {
                 "name": "rig",
@@ -198,10 +213,25 @@ def write_skinned_glb(
                 "joints": list(range(1, 2 + num_bones)),
             }
         ],
-        "animations": [{"name": "animation", "samplers": samplers, "channels": channels}],
+        "animations": animations,
     }
     add_material(doc, b, mesh)
     return write_document(path, doc, b)
+
+
+def _joint_channels(b: _Builder, time_acc: int, tracks: list) -> tuple[list, list]:
+    """The samplers and channels of one animation: a LINEAR ``translation`` (K,3) and
+    ``rotation`` (K,4) track per (node, translations, rotations) of ``tracks``."""
+    samplers, channels = [], []
+    for node, translation, rotation in tracks:
+        for values, kind, path_name in ((translation, "VEC3", "translation"),
+                                        (rotation, "VEC4", "rotation")):  # fmt: skip
+            out = b.array(values.astype(np.float32), kind, target=None)
+            samplers.append({"input": time_acc, "output": out, "interpolation": "LINEAR"})
+            channels.append(
+                {"sampler": len(samplers) - 1, "target": {"node": node, "path": path_name}}
+            )
+    return samplers, channels
 
 
 def _float32_weights(weights: np.ndarray) -> np.ndarray:
@@ -215,15 +245,16 @@ def _float32_weights(weights: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- reading
 
 
-def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
-    """The skin of a GLB's first skinned mesh, evaluated at every keyframe of its animation.
+def read_skinned_glb(path: str | Path, animation: int = 0) -> dict[str, np.ndarray | float]:
+    """The skin of a GLB's first skinned mesh, evaluated at every keyframe of animation
+    ``animation`` (the first by default; a loop's repeated last key dropped).
 
     Returns a dict of numpy arrays: ``rest`` (V,3) welded rest vertices (through
     ``_CANONICAL_INDEX`` when present), ``faces`` (F,3), ``weights`` (V,J) dense over the
     skin's joints, and per keyframe ``rotations`` (L,J,3,3) and ``translations`` (L,J,3)
     of each joint's skinning matrix (joint world matrix · inverse bind matrix), so that
     ``linear_blend_skinning(rest, weights, rotations, translations)`` gives the skinned
-    frames; ``times`` (L,) and ``fps``.
+    frames; ``times`` (L,), ``fps``, ``loop`` and ``name`` (the animation's).
     """
     path = Path(path)
     glb = _Glb(path)
@@ -262,7 +293,8 @@ def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
         if "inverseBindMatrices" in skin
         else np.tile(np.eye(4), (len(joints), 1, 1))
     )
-    anim = doc.get("animations", [{}])[0]
+    anims = doc.get("animations") or [{}]
+    anim = anims[animation]
     tracks: dict[tuple[int, str], np.ndarray] = {}
     times = None
     for ch in anim.get("channels", []):
@@ -273,6 +305,8 @@ def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
             sampler["output"]
         ).astype(np.float64)
     times = np.zeros(1) if times is None else times
+    fps, loop = clip_meta(doc, animation, times) if doc.get("animations") else (24.0, False)
+    keys = len(times) - 1 if loop and len(times) > 1 else len(times)
     nodes = doc["nodes"]
     parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
 
@@ -287,32 +321,48 @@ def read_skinned_glb(path: str | Path) -> dict[str, np.ndarray | float]:
             index = parent.get(index)
         return m
 
-    mats = np.array(
-        [[world(j, k) @ ibm[i] for i, j in enumerate(joints)] for k in range(len(times))]
-    )
+    mats = np.array([[world(j, k) @ ibm[i] for i, j in enumerate(joints)] for k in range(keys)])
     indices = glb.accessor(prim["indices"]).reshape(-1).astype(np.int64)
-    fps = doc["meshes"][node["mesh"]].get("extras", {}).get("textmesh4d", {}).get("fps")
     return {
         "rest": base[first],
         "faces": canon[indices].reshape(-1, 3),
         "weights": dense[first],
         "rotations": mats[..., :3, :3],
         "translations": mats[..., :3, 3],
-        "times": times,
-        "fps": float(fps) if fps else 24.0,
+        "times": times[:keys],
+        "fps": fps,
+        "loop": loop,
+        "name": anim.get("name") or DEFAULT_CLIP,
     }
+
+
+def skinned_clips(
+    path: Path, rest: MeshSequence, every: bool = True
+) -> list[tuple[str, MeshSequence]] | None:
+    """``rest`` (the one-frame reading of the GLB at ``path``) with the frames its skin gives
+    at each keyframe of each animation (the first only unless ``every``), named after the
+    animations; None when the file has no animated skin."""
+    glb = _Glb(Path(path))
+    anims = glb.doc.get("animations") or []
+    if not any("skin" in n for n in glb.doc.get("nodes", [])) or not anims:
+        return None
+    out = []
+    for index in range(len(anims) if every else 1):
+        skin = read_skinned_glb(path, index)
+        if len(skin["rest"]) != rest.num_vertices:
+            raise ExportError(f"{path}: the skinned mesh is not the file's first mesh")
+        frames = linear_blend_skinning(
+            *(torch.from_numpy(skin[k]) for k in ("rest", "weights", "rotations", "translations"))
+        )
+        out.append(
+            (skin["name"], MeshSequence(rest.mesh, frames.float(), skin["fps"], loop=skin["loop"]))
+        )
+    return unique_clip_names(out)
 
 
 def skinned_sequence(path: Path, rest: MeshSequence) -> MeshSequence:
     """``rest`` (the one-frame reading of the GLB at ``path``) with the frames its skin
-    gives at each keyframe; ``rest`` itself when the file has no animated skin."""
-    glb = _Glb(Path(path))
-    if not any("skin" in n for n in glb.doc.get("nodes", [])) or not glb.doc.get("animations"):
-        return rest
-    skin = read_skinned_glb(path)
-    if len(skin["rest"]) != rest.num_vertices:
-        raise ExportError(f"{path}: the skinned mesh is not the file's first mesh")
-    frames = linear_blend_skinning(
-        *(torch.from_numpy(skin[k]) for k in ("rest", "weights", "rotations", "translations"))
-    )
-    return MeshSequence(rest.mesh, frames.float(), skin["fps"])
+    gives at each keyframe of the first animation; ``rest`` itself when the file has no
+    animated skin."""
+    clips = skinned_clips(path, rest, every=False)
+    return rest if clips is None else clips[0][1]

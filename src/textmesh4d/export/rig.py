@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from textmesh4d.config import param, validate
 from textmesh4d.errors import ExportError
+from textmesh4d.export.clips import MeshClips
 from textmesh4d.export.sequence import MeshSequence
 from textmesh4d.fileio import write_json
 from textmesh4d.geometry.skinning import linear_blend_skinning
@@ -102,6 +103,10 @@ class Rig:
     """The settings the rig was solved with."""
     seconds: float = 0.0
     """Wall time of the decomposition (clustering, solve, pruning, evaluation)."""
+    clip_frames: dict[str, int] = field(default_factory=dict)
+    """Clip name → its frame count, in order, for a rig of several clips
+    (:func:`rig_clips`): the rig's frames are every clip's, one after the other. Empty
+    for a rig of one sequence."""
 
     @property
     def num_bones(self) -> int:
@@ -137,6 +142,21 @@ class Rig:
             weights = np.pad(weights, ((0, 0), (0, pad)))
         return order, weights
 
+    def clip_errors(self) -> dict[str, dict]:
+        """Clip name → its ``frames``, ``rmse`` and ``max`` (relative to the diagonal of all
+        clips' frames, :attr:`RigError.diagonal`); empty for a rig of one sequence."""
+        out, start = {}, 0
+        rmse, worst = self.error.rmse_per_frame, self.error.max_per_frame
+        for name, length in self.clip_frames.items():
+            part = slice(start, start + length)
+            out[name] = {
+                "frames": length,
+                "rmse": math.sqrt(sum(x * x for x in rmse[part]) / length),
+                "max": max(worst[part]),
+            }
+            start += length
+        return out
+
     def summary(self) -> dict:
         """The rig's sizes and errors as a JSON-ready dict (what ``rig.json`` holds)."""
         from textmesh4d.config import to_dict
@@ -150,7 +170,7 @@ class Rig:
             "seconds": self.seconds,
             "error": to_dict(self.error),
             "config": to_dict(self.config),
-        }
+        } | ({"clips": self.clip_errors()} if self.clip_frames else {})
 
 
 def decompose(
@@ -223,6 +243,22 @@ def rig_sequence(
     rest = torch.from_numpy(sequence.canonical_positions())
     frames = torch.from_numpy(np.stack(list(sequence.iter_frames())))
     return decompose(rest, frames, sequence.mesh.faces, config, progress=progress)
+
+
+def rig_clips(clips: MeshClips, config: RigConfig | None = None, *, progress: bool = False) -> Rig:
+    """One rig for every clip of ``clips``: :func:`decompose` over all their frames together
+    (one skeleton, one skin), with :attr:`Rig.clip_frames` set so the error is reported
+    per clip (:meth:`Rig.clip_errors`). A set of one clip is :func:`rig_sequence` of it."""
+    if clips.single:
+        return rig_sequence(clips.first, config, progress=progress)
+    first = clips.first
+    rest = torch.from_numpy(first.canonical_positions())
+    frames = torch.from_numpy(
+        np.stack([p for seq in clips.clips.values() for p in seq.iter_frames()])
+    )
+    rig = decompose(rest, frames, first.mesh.faces, config, progress=progress)
+    rig.clip_frames = {name: seq.num_frames for name, seq in clips.items()}
+    return rig
 
 
 def write_rig_json(rig: Rig, path: str | Path, outputs: dict | None = None) -> Path:

@@ -31,6 +31,10 @@ class MeshSequence:
     """Playback rate: frame i is shown at time i / fps seconds."""
     normals: Tensor | None = None
     """(L,V,3) float per-frame vertex normals, or None (viewers then compute their own)."""
+    loop: bool = False
+    """The clip is a cycle: frame L−1 leads back into frame 0. Writers then end the
+    animation with frame 0 repeated at time L / fps (glTF keyframes, USD time samples), so
+    players loop without a hitch; readers drop that repeated key and set ``loop`` again."""
 
     def __post_init__(self) -> None:
         mesh = self.mesh
@@ -65,6 +69,9 @@ class MeshSequence:
         if isinstance(self.fps, bool) or not (math.isfinite(fps) and fps > 0):
             raise ExportError(f"fps must be a positive number, got {self.fps!r}")
         self.fps = fps
+        if not isinstance(self.loop, (bool, np.bool_)):
+            raise ExportError(f"loop must be True or False, got {self.loop!r}")
+        self.loop = bool(self.loop)
 
     @property
     def num_frames(self) -> int:
@@ -76,8 +83,21 @@ class MeshSequence:
 
     @property
     def duration(self) -> float:
-        """Seconds from the first keyframe to the last: (L − 1) / fps."""
-        return (self.num_frames - 1) / self.fps
+        """Seconds from the first keyframe to the last: (L − 1) / fps, and L / fps for a loop."""
+        return (self.num_keys - 1) / self.fps
+
+    @property
+    def num_keys(self) -> int:
+        """Keyframes (time samples) the writers store: L, and L + 1 for a loop (frame 0 again)."""
+        return self.num_frames + int(self.loop)
+
+    def key_frame(self, k: int) -> int:
+        """The frame shown at keyframe ``k`` (``k`` mod L: the last key of a loop is frame 0)."""
+        return k % self.num_frames
+
+    def key_times(self) -> np.ndarray:
+        """(num_keys,) float64 keyframe times in seconds: k / fps."""
+        return np.arange(self.num_keys, dtype=np.float64) / self.fps
 
     def offset(self) -> np.ndarray:
         """(3,) float64: the user-unit translation of the normalization (zeros without one).

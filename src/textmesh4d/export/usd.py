@@ -14,7 +14,9 @@ Layout of the stages written here::
                           file, ``<stem>_texture.png``) ← UsdPrimvarReader_float2 ("st")
 
 Stage metadata: upAxis Y, metersPerUnit 1, timeCodesPerSecond = framesPerSecond = fps,
-startTimeCode 0, endTimeCode L−1.
+startTimeCode 0, endTimeCode L−1. A looping sequence has one more time code, L, with
+frame 0's points again (players loop from L back to 0 without a hitch), endTimeCode L
+and ``customLayerData`` ``textmesh4d = {loop = true}``; :func:`read_usd` drops that sample.
 """
 
 from __future__ import annotations
@@ -71,17 +73,18 @@ def write_usd(sequence: MeshSequence, path: str | Path, *, force: bool = False) 
         frame_bytes = sequence.num_vertices * 12 * (1 if normals is None else 2)
         per_save = max(1, _UNSAVED_BYTES // frame_bytes)
         for i in tqdm(
-            range(sequence.num_frames),
+            range(sequence.num_keys),
             desc="USD frames",
             unit="frame",
             leave=False,
-            disable=sequence.num_frames < 16,
+            disable=sequence.num_keys < 16,
         ):
-            p = sequence.frame_positions(i).astype(np.float32)
+            frame = sequence.key_frame(i)  # a loop's time code L shows frame 0 again
+            p = sequence.frame_positions(frame).astype(np.float32)
             points.Set(Vt.Vec3fArray.FromNumpy(p), Usd.TimeCode(i))
             extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([p.min(0), p.max(0)])), Usd.TimeCode(i))
             if normals is not None:
-                n = sequence.frame_normals(i).astype(np.float32)
+                n = sequence.frame_normals(frame).astype(np.float32)
                 normals.Set(Vt.Vec3fArray.FromNumpy(n), Usd.TimeCode(i))
             if crate and (i + 1) % per_save == 0 and not layer.Save():
                 raise ExportError(f"{path}: usd-core could not write the stage")
@@ -100,7 +103,7 @@ def _define_stage(stage, sequence: MeshSequence, png: Path | None):
     stage.SetTimeCodesPerSecond(sequence.fps)
     stage.SetFramesPerSecond(sequence.fps)
     stage.SetStartTimeCode(0)
-    stage.SetEndTimeCode(sequence.num_frames - 1)
+    stage.SetEndTimeCode(sequence.num_keys - 1)
     root = UsdGeom.Xform.Define(stage, "/Root")
     stage.SetDefaultPrim(root.GetPrim())
     offset = sequence.offset()
@@ -168,6 +171,8 @@ def _define_stage(stage, sequence: MeshSequence, png: Path | None):
     )
     UsdShade.MaterialBindingAPI.Apply(geom.GetPrim()).Bind(material)
     stage.SetMetadataByDictKey("customLayerData", "textmesh4d:fps", sequence.fps)
+    if sequence.loop:
+        stage.SetMetadataByDictKey("customLayerData", "textmesh4d:loop", True)
     return points, extent, normals
 
 
@@ -205,6 +210,9 @@ def read_usd(path: str | Path) -> MeshSequence:
 
     points_attr = geom.GetPointsAttr()
     times = points_attr.GetTimeSamples() or [Usd.TimeCode.Default()]
+    loop = bool(layer_data(stage, "loop", False))
+    if loop and len(times) > 1:
+        times = times[:-1]  # the repeated frame 0 that closes the loop
     xform = UsdGeom.Xformable(prim)
 
     def world(time) -> np.ndarray:
@@ -278,7 +286,13 @@ def read_usd(path: str | Path) -> MeshSequence:
         colors,
     )
     mesh.report.source = str(path)
-    return MeshSequence(mesh, torch.from_numpy(frames), float(fps), normals)
+    return MeshSequence(mesh, torch.from_numpy(frames), float(fps), normals, loop=loop)
+
+
+def layer_data(stage, key: str, default=None):
+    """``customLayerData["textmesh4d"][key]`` of a stage (written as ``"textmesh4d:<key>"``,
+    which usd-core nests), or ``default``."""
+    return stage.GetRootLayer().customLayerData.get("textmesh4d", {}).get(key, default)
 
 
 def _fan_corners(counts: np.ndarray) -> np.ndarray:
