@@ -233,3 +233,25 @@ def test_rig_clips_decomposes_all_frames_and_reports_each_clip(tmp_path):
         assert err.max() / diagonal == pytest.approx(summary["clips"][name]["max"], abs=1e-5)
     worst = max(c["max"] for c in summary["clips"].values())
     assert worst == pytest.approx(summary["error"]["max"])
+
+
+def test_rig_command_on_a_run_directory_with_clips(tmp_path, capsys):
+    from textmesh4d.cli import main
+
+    scene = load_scene("flapping", 5)
+    flap = MeshSequence(scene.mesh, scene.gt_frames, fps=10.0)
+    back_and_forth = MeshSequence(scene.mesh, scene.gt_frames.flip(0)[1:].clone(), fps=10.0)
+    run = tmp_path / "run"
+    write_all(MeshClips({"flap": flap, "back": back_and_forth}), run, formats=("glb",))
+    (run / "config.json").write_text("{}")
+    out = tmp_path / "bird.glb"
+    args = ["rig", str(run), "--out", str(out), "--bones", "4", "--iterations", "10"]
+    assert main([*args, "--threads", "1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 9 and list(summary["clips"]) == ["flap", "back"]
+    assert [c["frames"] for c in summary["clips"].values()] == [5, 4]
+    clips = read_glb_clips(out)
+    assert clips.names == ["flap", "back"] and clips["back"].num_frames == 4
+    diagonal = summary["error"]["diagonal"]
+    err = np.abs(clips["back"].frames.double().numpy() - back_and_forth.frames.numpy()).max()
+    assert err <= (summary["clips"]["back"]["max"] + 1e-5) * diagonal

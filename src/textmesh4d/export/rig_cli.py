@@ -2,6 +2,8 @@
 
 INPUT is a run directory (its ``animation.glb``, ``animation.usd`` or ``animation_obj/``),
 an animated GLB, a USD file or a folder of OBJ frames; OUT's extension picks the format.
+A GLB (or run) with several clips gives one skeleton and one skin for all of them, with an
+animation per clip, and the error per clip.
 The decomposition's sizes and errors are printed and written to ``rig.json`` beside OUT.
 """
 
@@ -29,8 +31,9 @@ OUTPUT_SUFFIXES = (".glb", ".usd", ".usda", ".usdc")
 
 
 def load_rig_input(path: Path):
-    """The :class:`MeshSequence` of a run directory, an animation file or an OBJ folder."""
-    from textmesh4d.export.convert import read_sequence
+    """The clips (:class:`~textmesh4d.export.clips.MeshClips`) of a run directory, an
+    animation file or an OBJ folder (one clip unless a GLB holds several)."""
+    from textmesh4d.export.convert import read_clips
 
     path = Path(path)
     if path.is_dir() and any((path / m).exists() for m in RUN_MARKERS):
@@ -41,7 +44,7 @@ def load_rig_input(path: Path):
                 "animation_obj/ (export.formats must include glb, usd or obj)"
             )
         path = found
-    return read_sequence(path)
+    return read_clips(path)
 
 
 def rig_command(
@@ -79,7 +82,7 @@ def rig_command(
     import dataclasses
 
     from textmesh4d.config import validate
-    from textmesh4d.export.rig import RigConfig, rig_sequence, write_rig_json
+    from textmesh4d.export.rig import RigConfig, rig_clips, write_rig_json
     from textmesh4d.export.usd import texture_path
     from textmesh4d.fileio import check_writable
 
@@ -93,10 +96,10 @@ def rig_command(
     summary_path = out.parent / "rig.json"
     for path in (out, summary_path):
         check_writable(path, force)
-    sequence = load_rig_input(input)
+    sequence = load_rig_input(input)  # every clip
     if suffix != ".glb" and sequence.mesh.texture is not None:
         check_writable(texture_path(out), force)
-    rig = rig_sequence(sequence, config, progress=not json_output)
+    rig = rig_clips(sequence, config, progress=not json_output)
     if suffix == ".glb":
         from textmesh4d.export.gltf_skin import write_skinned_glb
 
@@ -119,4 +122,9 @@ def rig_command(
         f"error: RMSE {100 * err.rmse:.3g} % of the bounding-box diagonal ({err.diagonal:.4g}), "
         f"max {100 * err.max:.3g} % (frame {worst})"
     )
+    for name, clip in rig.clip_errors().items():
+        typer.echo(
+            f"  clip {name}: {clip['frames']} frames, RMSE {100 * clip['rmse']:.3g} %, "
+            f"max {100 * clip['max']:.3g} %"
+        )
     typer.echo(f"wrote {out} and {summary_path}")
