@@ -278,3 +278,51 @@ def test_a_built_wheel_carries_a_working_viewer(tmp_path):
         assert page.evaluate("document.body.dataset.state") == "ready"
         assert page.evaluate("viewer.frames") == 4
     assert problems == []
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
+    from textmesh4d.export.clips import MeshClips
+
+    wave = waving_flag(8)
+    v = wave.mesh.vertices
+    bend = torch.stack(
+        [torch.stack([v[:, 0], v[:, 1], 0.3 * k * v[:, 0] ** 2], 1) for k in (0, 1, 2, 1)]
+    )
+    clips = MeshClips({"wave": wave, "bend": MeshSequence(wave.mesh, bend, 12.0, loop=True)})
+    glb = write_glb(clips, tmp_path / "flag.glb")
+    problems: list[str] = []
+    with serve(glb) as server, viewer_page(server.url, problems) as page:
+        assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text("#status")
+        assert page.evaluate("viewer.clips") == ["wave", "bend"]
+        assert page.is_visible("#clip") and page.evaluate("viewer.clip") == "wave"
+        assert page.evaluate("viewer.frames") == 8 and page.evaluate("viewer.loop") is False
+        page.select_option("#clip", "bend")
+        assert page.evaluate("viewer.clip") == "bend" and page.evaluate("viewer.loop") is True
+        assert page.evaluate("viewer.frames") == 4  # the repeated frame 0 is not a frame
+        assert page.inner_text("#play") == "Pause"  # it plays the chosen clip
+        page.wait_for_timeout(1000)  # three times the clip's 1/3 s: it wrapped around
+        assert page.evaluate("viewer.time") < 4 / 12.0 + 1e-6
+        assert page.inner_text("#play") == "Pause"
+        page.click("#play")
+
+        def shot() -> np.ndarray:
+            page.wait_for_timeout(100)
+            data = page.locator("#view canvas").screenshot()
+            return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), float)
+
+        page.fill("#frame", "0")
+        flat = shot()
+        page.fill("#frame", "2")
+        bent = shot()
+        assert page.inner_text("#counter") == "frame 3 / 4"
+        page.select_option("#clip", "wave")
+        assert page.evaluate("viewer.frames") == 8 and page.inner_text("#play") == "Play"
+        page.fill("#frame", "2")
+        waved = shot()
+    assert problems == []
+    assert (np.abs(bent - flat).sum(-1) > 30).mean() > 0.02  # the bend clip moves the flag
+    assert (np.abs(waved - bent).sum(-1) > 30).mean() > 0.02  # frame 2 of another clip

@@ -1,6 +1,8 @@
 // textmesh4d viewer: loads an animated GLB (one morph target per frame and a weights
 // animation, or a skinned mesh with a joint animation: `textmesh4d rig`) and plays it.
-// Controls: play/pause, frame slider, orbit, wireframe toggle, bones toggle (skins only).
+// Controls: play/pause, frame slider, orbit, wireframe toggle, bones toggle (skins only),
+// and a clip list when the file holds several named animations (one per clip). Playback
+// loops; a looping clip's last keyframe is its frame 0 again, so the wrap has no hitch.
 // The page is served by `textmesh4d view`; `files.json` names the GLB to open, and
 // `?file=NAME` picks another one in the served folder.
 import * as THREE from "three";
@@ -15,6 +17,7 @@ const ui = {
   counter: document.getElementById("counter"),
   wireframe: document.getElementById("wireframe"),
   bones: document.getElementById("bones"),
+  clip: document.getElementById("clip"),
 };
 
 const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
@@ -33,7 +36,7 @@ controls.enableDamping = true;
 
 const state = {
   mixer: null, action: null, frames: 1, fps: 24, playing: false, timer: new THREE.Timer(),
-  skinned: false, skeleton: null,
+  skinned: false, skeleton: null, clips: [], clip: null, loop: false, meshExtras: {},
 };
 
 function resize() {
@@ -46,7 +49,8 @@ window.addEventListener("resize", resize);
 
 function currentFrame() {
   if (!state.action) return 0;
-  return Math.min(state.frames - 1, Math.round(state.action.time * state.fps));
+  const i = Math.round(state.action.time * state.fps);
+  return state.loop ? i % state.frames : Math.min(state.frames - 1, i);
 }
 
 function showFrame() {
@@ -139,12 +143,46 @@ function frameCamera(root) {
   controls.update();
 }
 
+function clipInfo(clip, index) {
+  // fps, loop and frame count of an animation: its extras (several clips), else the mesh's
+  // (one clip), else its key times; a loop's last key repeats frame 0 and is not a frame
+  const json = state.gltf.parser.json.animations?.[index] ?? {};
+  const ours = json.extras?.textmesh4d ?? (index === 0 ? state.meshExtras : {});
+  const keys = Math.max(1, ...clip.tracks.map((t) => t.times.length));
+  const loop = Boolean(ours.loop) && keys > 1;
+  const frames = loop ? keys - 1 : keys;
+  const fps = ours.fps ?? (clip.duration > 0 && keys > 1 ? (keys - 1) / clip.duration : 24);
+  return { frames, fps, loop };
+}
+
+function selectClip(name) {
+  // play the named clip from its first frame (the previous one stops)
+  const index = state.clips.findIndex((c) => c.name === name);
+  if (index < 0) throw new Error(`no clip ${name}`);
+  const clip = state.clips[index];
+  const playing = state.playing || state.action === null;
+  if (state.action) state.action.stop();
+  state.action = state.mixer.clipAction(clip);
+  state.action.setLoop(THREE.LoopRepeat, Infinity);
+  state.action.play();
+  Object.assign(state, clipInfo(clip, index));
+  state.clip = clip.name;
+  ui.clip.value = clip.name;
+  ui.frame.max = String(state.frames - 1);
+  state.action.time = 0;
+  state.mixer.update(0);
+  setPlaying(playing);
+  showFrame();
+}
+
 async function load() {
   const listing = await (await fetch("files.json")).json();
   const file = new URLSearchParams(location.search).get("file") ?? listing.default;
   if (!file) throw new Error("no .glb file in the served folder");
   const url = "files/" + file.split("/").map(encodeURIComponent).join("/");
   const gltf = await new GLTFLoader().loadAsync(url);
+  state.gltf = gltf;
+  state.meshExtras = gltf.parser.json.meshes?.[0]?.extras?.textmesh4d ?? {};
   scene.add(gltf.scene);
   let morphCount = 0;
   gltf.scene.traverse((obj) => {
@@ -154,22 +192,29 @@ async function load() {
       obj.frustumCulled = false; // the bones move it out of its rest-pose bounds
     }
   });
+  state.clips = gltf.animations;
   const clip = gltf.animations[0] ?? null;
-  const fps = gltf.parser.json.meshes?.[0]?.extras?.textmesh4d?.fps;
-  // a skin's frames are its keyframes; a morph-target animation has one target per frame
-  const keyframes = clip ? Math.max(...clip.tracks.map((t) => t.times.length)) : 1;
-  state.frames = Math.max(1, state.skinned ? keyframes : morphCount);
+  // a clip's frames are its keyframes (less a loop's repeated frame 0)
+  if (clip) {
+    Object.assign(state, clipInfo(clip, 0));
+  } else {
+    state.frames = Math.max(1, morphCount);
+    state.fps = state.meshExtras.fps ?? 24;
+  }
+  for (const c of state.clips) ui.clip.add(new Option(c.name, c.name));
+  ui.clip.hidden = state.clips.length < 2;
   if (state.skinned) {
     state.skeleton = new THREE.SkeletonHelper(gltf.scene);
     state.skeleton.visible = ui.bones.checked;
     scene.add(state.skeleton);
   }
   ui.bones.disabled = !state.skinned;
-  state.fps = fps ?? (clip && clip.duration > 0 && state.frames > 1 ? (state.frames - 1) / clip.duration : 24);
   if (clip) {
     state.mixer = new THREE.AnimationMixer(gltf.scene);
     state.action = state.mixer.clipAction(clip);
+    state.action.setLoop(THREE.LoopRepeat, Infinity);
     state.action.play();
+    state.clip = clip.name;
   }
   frameCamera(gltf.scene);
   ui.frame.max = String(state.frames - 1);
@@ -181,6 +226,7 @@ async function load() {
 }
 
 ui.play.addEventListener("click", () => setPlaying(!state.playing));
+ui.clip.addEventListener("change", () => selectClip(ui.clip.value));
 ui.frame.addEventListener("input", () => setFrame(Number(ui.frame.value)));
 ui.bones.addEventListener("change", () => {
   if (state.skeleton) state.skeleton.visible = ui.bones.checked;
@@ -209,6 +255,9 @@ window.viewer = {
   setFrame, setPlaying,
   get frames() { return state.frames; }, get fps() { return state.fps; },
   get skinned() { return state.skinned; },
+  get clips() { return state.clips.map((c) => c.name); }, get clip() { return state.clip; },
+  get loop() { return state.loop; }, get time() { return state.action ? state.action.time : 0; },
+  selectClip,
   get bones() { return state.skeleton ? state.skeleton.bones.length : 0; },
   skinnedPositions,
 };
