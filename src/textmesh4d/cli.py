@@ -360,10 +360,15 @@ def models_check(
 # --- generate (pipeline) ---
 
 
-def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet) -> None:
-    """Shared body of ``generate`` and ``animate``: a new run, or ``--resume`` of an old one."""
+def _run_pipeline(
+    prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips=()
+) -> None:
+    """Shared body of ``generate`` and ``animate``: a new run, or ``--resume`` of an old one.
+
+    ``clips``: the run's named clips (:func:`~textmesh4d.pipeline.clips.clips_from_options`)."""
     import re as _re
 
+    from textmesh4d.config import validate
     from textmesh4d.errors import ConfigError
     from textmesh4d.pipeline import generate as _generate
     from textmesh4d.pipeline import resolve_config
@@ -374,6 +379,7 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
         others = {"a prompt": prompt, "a mesh": mesh, "--out": out, "--seed": seed}
         others |= {"--frames": frames, "--set": overrides or None, "--force": force or None}
         others["--preset"] = None if preset == "paper" else preset
+        others["--clip"] = list(clips) or None
         given = [name for name, value in others.items() if value is not None]
         if given:
             raise ConfigError(
@@ -391,6 +397,9 @@ def _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, res
             from_mesh=mesh,
             overrides=overrides or [],
         )
+        if clips:
+            cfg.clips = list(clips)
+            validate(cfg)
         if out is None:
             slug = _re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
             out = default_run_path(slug)
@@ -415,6 +424,25 @@ _SET = typer.Option(
 _FORCE = typer.Option("--force", help="Reuse a non-empty run directory, replacing its files.")
 _RESUME = typer.Option("--resume", help="Continue the run in RUN_DIR from its last checkpoint.")
 _QUIET = typer.Option("--quiet", help="No progress bars.")
+_CLIP = typer.Option(
+    "--clip",
+    help="A named clip NAME=PROMPT (repeatable): one dynamic stage per clip on the same mesh, "
+    "all in one GLB (an animation each) and one rig.",
+)
+_CLIP_FRAMES = typer.Option("--clip-frames", help="NAME=N: frames of clip NAME (repeatable).")
+_CLIP_SECONDS = typer.Option(
+    "--clip-seconds", help="NAME=S: clip NAME lasts S seconds, round(S·fps) frames (repeatable)."
+)
+_CLIP_LOOP = typer.Option("--clip-loop", help="NAME: clip NAME is a loop (repeatable).")
+
+
+def _clips(clip, clip_frames, clip_seconds, clip_loop) -> list:
+    """The ClipConfigs of the clip options (checked; none without ``--clip``)."""
+    if not (clip or clip_frames or clip_seconds or clip_loop):
+        return []
+    from textmesh4d.pipeline.clips import clips_from_options
+
+    return clips_from_options(clip, clip_frames, clip_seconds, clip_loop)
 
 
 @app.command("generate")
@@ -431,9 +459,19 @@ def generate(
     force: Annotated[bool, _FORCE] = False,
     resume: Annotated[Path | None, _RESUME] = None,
     quiet: Annotated[bool, _QUIET] = False,
+    clip: Annotated[list[str] | None, _CLIP] = None,
+    clip_frames: Annotated[list[str] | None, _CLIP_FRAMES] = None,
+    clip_seconds: Annotated[list[str] | None, _CLIP_SECONDS] = None,
+    clip_loop: Annotated[list[str] | None, _CLIP_LOOP] = None,
 ) -> None:
-    """Text → animated textured mesh: static stage, dynamic stage, exports, in one run directory."""
-    _run_pipeline(prompt, from_mesh, out, preset, seed, frames, overrides, force, resume, quiet)
+    """Text → animated textured mesh: static stage, dynamic stage, exports, in one run directory.
+
+    With ``--clip NAME=PROMPT`` (repeatable) the prompt is the object's, and each clip is a
+    dynamic stage of its own on the one mesh."""
+    clips = _clips(clip, clip_frames, clip_seconds, clip_loop)
+    _run_pipeline(
+        prompt, from_mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips
+    )
 
 
 @app.command("animate")
@@ -450,13 +488,22 @@ def animate(
     force: Annotated[bool, _FORCE] = False,
     resume: Annotated[Path | None, _RESUME] = None,
     quiet: Annotated[bool, _QUIET] = False,
+    clip: Annotated[list[str] | None, _CLIP] = None,
+    clip_frames: Annotated[list[str] | None, _CLIP_FRAMES] = None,
+    clip_seconds: Annotated[list[str] | None, _CLIP_SECONDS] = None,
+    clip_loop: Annotated[list[str] | None, _CLIP_LOOP] = None,
 ) -> None:
-    """Animate your own mesh with video score distillation (its texture, else vertex colors, else gray)."""
+    """Animate your own mesh with video score distillation (its texture, else vertex colors, else gray).
+
+    ``--clip NAME=PROMPT`` (repeatable) instead of the prompt: one clip per motion."""
+    clips = _clips(clip, clip_frames, clip_seconds, clip_loop)
+    if clips and prompt is None:
+        prompt = clips[0].prompt  # the run's prompt (its name, the CLIP score): the first clip's
     if resume is None and (mesh is None or not prompt):
         from textmesh4d.errors import ConfigError
 
         raise ConfigError('usage: textmesh4d animate MESH "prompt" (or --resume RUN_DIR)')
-    _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet)
+    _run_pipeline(prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips)
 
 
 # --- app (the local web page; Gradio is imported only when it runs) ---

@@ -126,6 +126,9 @@ class DynamicStageConfig:
     """Analytic antialiasing (silhouette gradients) in training renders."""
     seed: int = 0
     """Seed of camera draws and surface samples."""
+    loop: bool = False
+    """The animation is a cycle: frame L−1 leads back into frame 0 (the exports mark and
+    play it as a loop)."""
 
     def check(self) -> None:
         for name in ("elevation_range", "azimuth_range", "distance_range"):

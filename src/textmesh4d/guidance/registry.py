@@ -115,3 +115,31 @@ def build_guidance(
     else:
         guidance = VideoSDS(parts, prompt, config)
     return guidance.to(device)
+
+
+def build_guidances(
+    config: PriorConfig, prompts: list[str], *, device: torch.device | str | None = None
+) -> list[Guidance]:
+    """One guidance per prompt, as :func:`build_guidance` builds it, with the weights loaded
+    once: the guidances share the UNet and VAE, each keeps its own prompt embeddings and
+    random generator (the clips of one run). VSD, whose LoRA is trained per guidance, is
+    built once per prompt."""
+    import copy
+
+    for prompt in prompts:
+        check_prompt(prompt)
+    if len(prompts) == 1 or isinstance(config, VSDConfig):
+        return [build_guidance(config, prompt, device=device) for prompt in prompts]
+    device = torch.device(device or "cpu")
+    if not isinstance(config, (SDSConfig, MVDreamConfig, VideoSDSConfig)):
+        raise ConfigError(f"no guidance is built from {type(config).__name__}")
+    check_models(config)
+    parts = _components(config, config.model, device)
+    kinds = (
+        (SDSConfig, StableDiffusionSDS),
+        (MVDreamConfig, MVDreamSDS),
+        (VideoSDSConfig, VideoSDS),
+    )
+    cls = next(guidance for kind, guidance in kinds if isinstance(config, kind))
+    # a shallow copy each: a guidance drops its copy's text encoder once its prompt is encoded
+    return [cls(copy.copy(parts), prompt, config).to(device) for prompt in prompts]

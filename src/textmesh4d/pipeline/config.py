@@ -21,6 +21,7 @@ from textmesh4d.export.preview import PreviewConfig
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.guidance.clip_score import CLIPScoreConfig
 from textmesh4d.guidance.presets import PriorsPreset, get_preset
+from textmesh4d.pipeline.clips import ClipConfig, check_clips
 from textmesh4d.static.stage import StaticStageConfig
 
 
@@ -92,6 +93,9 @@ class PipelineConfig:
     """The static stage."""
     dynamic: DynamicStageConfig = field(default_factory=DynamicStageConfig)
     """The dynamic stage."""
+    clips: list[ClipConfig] = field(default_factory=list)
+    """Named clips of one character (``--clip NAME=PROMPT``): one dynamic stage per clip on
+    the same canonical mesh, each with its own prompt (empty: one clip, ``prompt``'s)."""
     export: ExportConfig = field(default_factory=ExportConfig)
     """Exports."""
     checkpoints: CheckpointConfig = field(default_factory=CheckpointConfig)
@@ -107,6 +111,7 @@ class PipelineConfig:
     def check(self) -> None:
         if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
             raise ConfigError(f"device={self.device!r} is not auto, cpu, cuda, cuda:N or mps")
+        check_clips(self.clips)
 
 
 def paper_config() -> PipelineConfig:

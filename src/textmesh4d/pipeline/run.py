@@ -14,7 +14,7 @@ import logging
 import random
 import resource
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +23,13 @@ import torch
 from tqdm.auto import tqdm
 
 from textmesh4d.config import load_config, to_dict, validate
-from textmesh4d.dynamic.stage import DynamicStage
+from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
 from textmesh4d.errors import ConfigError, TextMesh4DError
 from textmesh4d.fileio import write_with
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
 from textmesh4d.memory import PhaseMemory
+from textmesh4d.pipeline.clip_run import ClipRunner
 from textmesh4d.pipeline.config import PipelineConfig
 from textmesh4d.pipeline.state import (
     CHECKPOINT_NAME,
@@ -64,6 +65,8 @@ class RunResult:
     """Format → written path."""
     metrics: dict[str, Any]
     """What metrics.json holds."""
+    clips: dict[str, torch.Tensor] = field(default_factory=dict)
+    """Clip name → (L,V,3) frames, for a run with several clips (``frames`` is the first's)."""
 
 
 def _peak_memory(device: torch.device) -> dict[str, int]:
@@ -127,6 +130,8 @@ class _Run:
         """The video guidance's part of a checkpoint, loaded once that guidance is built."""
         self.live = RunProgress(run.path)
         """progress.json after every step, and the stop request (textmesh4d/progress.py)."""
+        self.clip_runner = ClipRunner(self) if config.clips else None
+        """The clips of a run with several (:mod:`textmesh4d.pipeline.clip_run`)."""
 
     # ----------------------------------------------------------------- building
     def build(self) -> None:
@@ -178,7 +183,10 @@ class _Run:
 
         self.release_static_priors()
         cfg = self.config
-        self.guidance_video = build_guidance(cfg.priors.video, cfg.prompt, device=self.device)
+        if self.clip_runner is not None:  # one guidance per clip, the weights loaded once
+            self.guidance_video = self.clip_runner.build_video()
+        else:
+            self.guidance_video = build_guidance(cfg.priors.video, cfg.prompt, device=self.device)
         load_guidance_state(self.guidance_video, self.saved_video_state)
         self.saved_video_state = {}
 
@@ -216,6 +224,8 @@ class _Run:
             state["dynamic"] = self._dynamic_state()
         if self.frames is not None:
             state["frames"] = self.frames
+        if self.clip_runner is not None:
+            state["clips"] = self.clip_runner.state()
         write_with(self.run.path_for(CHECKPOINT_NAME), lambda tmp: torch.save(state, tmp))
         self.write_metrics(final=False)
 
@@ -235,6 +245,8 @@ class _Run:
             self.static.load_state_dict(state["static"])
         self.saved_dynamic = state.get("dynamic")
         self.frames = state.get("frames")
+        if self.clip_runner is not None:
+            self.clip_runner.load_state(state.get("clips"))
         log.info("resuming at stage %s", self.stage_name)
 
     def _resume_rng(self) -> None:
@@ -330,17 +342,27 @@ class _Run:
         return rest, res.static_jacobians - eye, m
 
     def run_dynamic(self) -> None:
-        cfg = self.config
+        if self.clip_runner is not None:
+            self.clip_runner.run_dynamic()
+            return
         self.memory.start("dynamic/build")
         self.build_video()
+        self.frames = self.dynamic_clip(self.config.dynamic)
+        self.enter("export")
+        self.checkpoint()
+
+    def dynamic_clip(self, dynamic: DynamicStageConfig) -> torch.Tensor:
+        """One dynamic stage with ``dynamic``'s settings and the video guidance built; its
+        (L,V,3) frames (a saved state of the stage is continued)."""
+        cfg = self.config
         self.memory.start("dynamic")
         mesh, offsets, _ = self.dynamic_inputs()
-        self.dynamic = DynamicStage(mesh, self.guidance_video, cfg.dynamic, static_offsets=offsets)
+        self.dynamic = DynamicStage(mesh, self.guidance_video, dynamic, static_offsets=offsets)
         if self.saved_dynamic is not None:
             self._load_dynamic_state(self.saved_dynamic)
             self.saved_dynamic = None
         self._resume_rng()
-        steps = cfg.dynamic.steps
+        steps = dynamic.steps
         c = cfg.checkpoints
         with tqdm(
             total=steps,
@@ -361,9 +383,7 @@ class _Run:
                     self.checkpoint()
                 self.report("dynamic", self.dynamic_step, steps, record)
         with torch.no_grad():
-            self.frames = self.dynamic.frames().detach().float()
-        self.enter("export")
-        self.checkpoint()
+            return self.dynamic.frames().detach().float()
 
     @torch.no_grad()
     def preview_dynamic(self) -> None:
@@ -403,6 +423,10 @@ class _Run:
         for name in ("uvs", "uv_faces", "texture", "vertex_colors"):
             if getattr(canonical, name) is not None:
                 tensors[name] = getattr(canonical, name)
+        animation = seq
+        if self.clip_runner is not None:
+            animation = self.clip_runner.animation(canonical, seq.fps)
+            tensors |= self.clip_runner.tensors()
         tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
         write_with(self.run.path_for(RESULT_NAME), lambda tmp: save_file(tensors, str(tmp)))
         if self.static is not None:
@@ -412,7 +436,7 @@ class _Run:
             write_all(still, self.run.path, formats=("glb",), force=True, stem="canonical")
         # the run directory is this run's own: exports left by an interrupted attempt are replaced
         paths = write_all(
-            seq,
+            animation,
             self.run.path,
             formats=self.config.export.formats,
             force=True,
@@ -442,6 +466,9 @@ class _Run:
             if self.static.extraction is not None:
                 metrics["marching_cubes"] = to_dict(self.static.extraction)
         curves.update({f"dynamic/{k}": v for k, v in _curves(self.dynamic_history).items()})
+        if self.clip_runner is not None:  # finished clips: dynamic/<clip>/<loss>
+            for name, history in self.clip_runner.histories.items():
+                curves.update({f"dynamic/{name}/{k}": v for k, v in _curves(history).items()})
         metrics["loss_curves"] = curves
         if final:
             metrics.update(self.final_metrics())
@@ -461,6 +488,8 @@ class _Run:
             ),
             "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
         }
+        if self.clip_runner is not None:
+            out["clips"] = self.clip_runner.metrics(canonical)
         self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
         self.memory.stop()
@@ -533,7 +562,8 @@ class _Run:
             _, _, canonical = self.dynamic_inputs()
             log.info("run finished: %s", self.run.path)
             assert self.frames is not None
-            return RunResult(self.run.path, canonical, self.frames, exports, metrics)
+            clips = {} if self.clip_runner is None else dict(self.clip_runner.frames)
+            return RunResult(self.run.path, canonical, self.frames, exports, metrics, clips)
 
 
 def check_priors(config: PipelineConfig) -> None:
