@@ -203,3 +203,63 @@ def test_bad_clip_options_are_one_line_before_any_work(tmp_path, capsys):
     with pytest.raises(ConfigError, match="used twice"):
         generate(cfg, tmp_path / "never", progress=False)
     assert not (tmp_path / "never").exists()
+
+
+def test_batch_lines_take_clips(tmp_path):
+    from textmesh4d.batch.jobs import Job, make_jobs, read_prompts
+
+    path = tmp_path / "p.jsonl"
+    path.write_text(
+        '{"prompt": "a corgi", "clips": {"walk": "a corgi walking", "jump": "a corgi jumping"}}\n'
+        '{"prompt": "a corgi"}\n'
+    )
+    with_clips, plain = make_jobs(read_prompts(path), preset="cpu-tiny")
+    assert with_clips.clips == (("walk", "a corgi walking"), ("jump", "a corgi jumping"))
+    cfg = with_clips.config()
+    assert [(c.name, c.prompt) for c in cfg.clips] == list(with_clips.clips)
+    assert plain.config().clips == [] and with_clips.name != plain.name
+    # a line without clips keeps the job name it had (the key gains no entry)
+    assert plain.name == Job(prompt="a corgi", seed=0, preset="cpu-tiny", line=2).name
+    for line, message in [
+        ('{"prompt": "x", "clips": {"a": "walk", "A": "run"}}', "used twice"),
+        ('{"prompt": "x", "clips": {"a": ""}}', "empty prompt"),
+        ('{"prompt": "x", "clips": ["a"]}', "expected a mapping"),
+    ]:
+        path.write_text(line + "\n")
+        with pytest.raises(ConfigError, match=message) as err:
+            read_prompts(path)
+        assert str(err.value).startswith(f"{path}:1: ")
+
+
+def test_the_app_takes_a_clips_field(tmp_path):
+    import sys
+
+    from test_app import FAKE_WORKER
+    from textmesh4d.app.config import AppConfig
+    from textmesh4d.app.jobs import JobQueue
+    from textmesh4d.app.submit import Submitter
+
+    queue = JobQueue(1, command=[sys.executable, "-c", FAKE_WORKER], poll_seconds=0.02)
+    runs = tmp_path / "runs"
+    submit = Submitter(AppConfig(runs=str(runs)), queue)
+    try:
+        with pytest.raises(ConfigError, match="'walk' is used twice"):
+            submit.generate("a corgi", "cpu-tiny", 0, 0, "", "walk=a\nwalk=b")
+        with pytest.raises(ConfigError, match="empty prompt"):
+            submit.generate("a corgi", "cpu-tiny", 0, 0, "", "walk=")
+        assert not runs.exists() or list(runs.iterdir()) == []  # nothing was queued
+        clips = "# two motions\nwalk=a corgi walking\n\njump=a corgi jumping\n"
+        job = submit.generate("a corgi", "cpu-tiny", 0, 0, "", clips)
+        assert job.argv[job.argv.index("--clip") :][:4] == [
+            "--clip",
+            "walk=a corgi walking",
+            "--clip",
+            "jump=a corgi jumping",
+        ]
+        # the queued command line is one the CLI takes: its clips parse back the same
+        from textmesh4d.pipeline.clips import clips_from_options
+
+        given = [job.argv[i + 1] for i, a in enumerate(job.argv) if a == "--clip"]
+        assert [c.name for c in clips_from_options(given)] == ["walk", "jump"]
+    finally:
+        queue.close()

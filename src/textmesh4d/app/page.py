@@ -3,7 +3,8 @@
 Stable element ids (for tests and users' own automation): ``prompt``, ``preset``, ``seed``,
 ``frames``, ``generate``, ``stop``, ``progress`` (a text containing ``done`` when the job has
 finished and ``failed: <error>`` when it failed), ``preview``, ``viewer``, ``downloads``,
-``runs``; also ``overrides`` (the advanced ``--set`` box), ``mesh``, ``animate-prompt`` and
+``runs``; also ``overrides`` (the advanced ``--set`` box), ``clips`` (one ``NAME=PROMPT`` a
+line: named clips), ``mesh``, ``animate-prompt`` and
 ``animate`` (Animate), ``run-choice``, ``open-run``, ``resume-run``, ``refresh-runs`` (Runs),
 ``sheet``, ``video``, ``metrics`` and ``priors-note``.
 
@@ -135,13 +136,15 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         line = job_line(job.run_dir, job.status, queue.position(job.id), job.device)
         return [{"job": job.id}, *cleared(line)]
 
-    def on_generate(prompt, preset, seed, frames, overrides):
-        return start(lambda: submitter.generate(prompt, preset, seed, frames, overrides))
+    def on_generate(prompt, preset, seed, frames, overrides, clips):
+        return start(lambda: submitter.generate(prompt, preset, seed, frames, overrides, clips))
 
-    def on_animate(upload, prompt, preset, seed, frames, overrides):
+    def on_animate(upload, prompt, preset, seed, frames, overrides, clips):
         name = Path(upload).name if upload else None
         return start(
-            lambda: submitter.animate(upload, prompt, preset, seed, frames, overrides, name)
+            lambda: submitter.animate(
+                upload, prompt, preset, seed, frames, overrides, name, clips=clips
+            )
         )
 
     def on_resume(name):
@@ -210,6 +213,13 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
                 placeholder="dynamic.steps=100\nexport.formats=glb,usd,obj,mp4,png",
                 elem_id="overrides",
             )
+        with gr.Accordion("Clips: one NAME=PROMPT a line (a dynamic stage each)", open=False):
+            clips = gr.Textbox(
+                lines=3,
+                show_label=False,
+                placeholder="walk=a corgi walking\njump=a corgi jumping",
+                elem_id="clips",
+            )
         with gr.Tabs():
             with gr.Tab("Generate"):
                 prompt = gr.Textbox(
@@ -266,7 +276,7 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         timer = gr.Timer(config.poll_seconds)
 
         shown = [progress, preview, viewer, sheet, video, metrics, files]
-        settings = [preset, seed, frames, overrides]
+        settings = [preset, seed, frames, overrides, clips]
         generate.click(on_generate, [prompt, *settings], [state, *shown])
         prompt.submit(on_generate, [prompt, *settings], [state, *shown])
         animate.click(on_animate, [mesh, motion, *settings], [state, *shown])

@@ -47,6 +47,16 @@ def resolve_device(name: str) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def parse_clips(text: str | None) -> list:
+    """The page's Clips box (one ``NAME=PROMPT`` a line; blank lines and ``#`` comments
+    skipped) as checked :class:`~textmesh4d.pipeline.clips.ClipConfig` entries."""
+    from textmesh4d.pipeline.clips import clips_from_options
+
+    lines = [line.strip() for line in (text or "").splitlines()]
+    lines = [line for line in lines if line and not line.startswith("#")]
+    return clips_from_options(lines) if lines else []
+
+
 def slug(prompt: str) -> str:
     """The CLI's run-name stem for ``prompt``."""
     return re.sub(r"[^a-z0-9]+", "-", prompt.lower()).strip("-")[:40] or "run"
@@ -67,10 +77,13 @@ class Submitter:
             path, n = self.runs / f"{stem}-{n}", n + 1
         return path
 
-    def _resolve(self, preset, prompt, seed, frames, overrides, from_mesh=None):
+    def _resolve(self, preset, prompt, seed, frames, overrides, from_mesh=None, clips=()):
+        from textmesh4d.config import validate
         from textmesh4d.pipeline import check_priors, resolve_config
 
         frames = frames or None  # 0 or blank: the preset's
+        if clips and from_mesh is not None and not (prompt or "").strip():
+            prompt = clips[0].prompt  # animate: the first clip's motion names the run
 
         cfg = resolve_config(
             preset,
@@ -80,12 +93,17 @@ class Submitter:
             from_mesh=from_mesh,
             overrides=[*self.config.default_overrides, *parse_overrides(overrides)],
         )
+        if clips:
+            cfg.clips = list(clips)
+            validate(cfg)
         check_priors(cfg)  # missing weights: the models' message, before anything is queued
         return cfg
 
     @staticmethod
     def _options(cfg, seed, frames, overrides: list[str]) -> list[str]:
         argv = ["--preset", cfg.preset]
+        for clip in cfg.clips:
+            argv += ["--clip", f"{clip.name}={clip.prompt}"]
         if seed is not None:
             argv += ["--seed", str(int(seed))]
         if frames:
@@ -95,10 +113,17 @@ class Submitter:
         return [*argv, "--quiet"]
 
     def generate(
-        self, prompt: str, preset: str, seed=None, frames=None, overrides: str | None = None
+        self,
+        prompt: str,
+        preset: str,
+        seed=None,
+        frames=None,
+        overrides: str | None = None,
+        clips: str | None = None,
     ) -> Job:
-        """Queue ``textmesh4d generate`` for the page's inputs."""
-        cfg = self._resolve(preset, prompt, seed, frames, overrides)
+        """Queue ``textmesh4d generate`` for the page's inputs (``clips``: the Clips box,
+        one ``NAME=PROMPT`` a line)."""
+        cfg = self._resolve(preset, prompt, seed, frames, overrides, clips=parse_clips(clips))
         run = self._run_dir(cfg.prompt)
         items = [*self.config.default_overrides, *parse_overrides(overrides)]
         argv = ["generate", cfg.prompt, "--out", str(run), "--force"]
@@ -135,6 +160,7 @@ class Submitter:
         frames=None,
         overrides: str | None = None,
         original_name: str | None = None,
+        clips: str | None = None,
     ) -> Job:
         """Queue ``textmesh4d animate`` for an uploaded mesh (read once here: bad files fail now)."""
         from textmesh4d.pipeline import load_user_mesh
@@ -145,7 +171,9 @@ class Submitter:
         stored = self.store_upload(upload, name)
         try:
             load_user_mesh(stored)
-            cfg = self._resolve(preset, prompt, seed, frames, overrides, from_mesh=stored)
+            cfg = self._resolve(
+                preset, prompt, seed, frames, overrides, from_mesh=stored, clips=parse_clips(clips)
+            )
         except TextMesh4DError as exc:
             stored.unlink(missing_ok=True)
             # the user knows the file by its own name, not the stored one

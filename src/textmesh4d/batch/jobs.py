@@ -7,6 +7,7 @@ line::
     {"prompt": "a corgi wagging its tail"}
     {"prompt": "a robot waving", "seed": 3, "frames": 16, "mesh": "robot.glb"}
     {"prompt": "a flag in the wind", "set": ["dynamic.steps=500"]}
+    {"prompt": "a corgi", "clips": {"walk": "a corgi walking", "jump": "a corgi jumping"}}
 
 ``seed`` fixes that line's seed (otherwise each of ``--seeds``), ``frames`` the number of
 frames, ``mesh`` makes it an ``animate`` job (a relative path is relative to the prompt
@@ -46,7 +47,7 @@ paper."""
 JSON_LINES_SUFFIXES = (".jsonl", ".ndjson")
 """File name endings read as JSON Lines; any other prompt file is read as text."""
 
-_JSON_KEYS = ("prompt", "seed", "frames", "mesh", "set")
+_JSON_KEYS = ("prompt", "seed", "frames", "mesh", "set", "clips")
 
 RunState = Literal["done", "started", "new"]
 """What a run directory holds: a finished run, a run that has started (it has its
@@ -69,6 +70,8 @@ class PromptLine:
     """A mesh to animate (an ``animate`` job), as an absolute path."""
     overrides: tuple[str, ...] = ()
     """The line's own ``key=value`` overrides."""
+    clips: tuple[tuple[str, str], ...] = ()
+    """Named clips (name, motion prompt), in order: one dynamic stage each (``"clips"``)."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,8 @@ class Job:
     """Overrides in the order they apply: the command's ``--set``, then the line's ``set``."""
     line: int = 0
     """Line of the prompt file the job comes from (0: not from a file)."""
+    clips: tuple[tuple[str, str], ...] = ()
+    """Named clips (name, motion prompt), in order (none: one clip, the prompt's)."""
 
     @property
     def kind(self) -> str:
@@ -104,7 +109,7 @@ class Job:
             "frames": self.frames,
             "mesh": self.mesh,
             "set": list(self.overrides),
-        }
+        } | ({"clips": [list(c) for c in self.clips]} if self.clips else {})
 
     @property
     def name(self) -> str:
@@ -117,7 +122,7 @@ class Job:
         from textmesh4d.pipeline import resolve_config
 
         try:
-            return resolve_config(
+            cfg = resolve_config(
                 self.preset,
                 prompt=self.prompt,
                 seed=self.seed,
@@ -125,6 +130,11 @@ class Job:
                 from_mesh=self.mesh,
                 overrides=list(self.overrides),
             )
+            if self.clips:
+                from textmesh4d.pipeline.clips import clips_from_mapping
+
+                cfg.clips = clips_from_mapping(dict(self.clips))
+            return cfg
         except ConfigError as exc:
             where = f"line {self.line}: " if self.line else ""
             raise ConfigError(f"{where}{exc}") from None
@@ -176,7 +186,8 @@ def _json_line(text: str, number: int, path: Path) -> PromptLine:
     unknown = sorted(set(data) - set(_JSON_KEYS))
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(_JSON_KEYS)})")
-    prompt = data.get("prompt")
+    clips = _json_clips(data.get("clips"), where)
+    prompt = data.get("prompt", clips[0][1] if clips else None)  # animate: the first clip's
     if not isinstance(prompt, str) or not prompt.strip():
         raise ConfigError(f"{where}: 'prompt' must be a non-empty string")
     for key in ("seed", "frames"):
@@ -200,7 +211,22 @@ def _json_line(text: str, number: int, path: Path) -> PromptLine:
         frames=data.get("frames"),
         mesh=mesh,
         overrides=tuple(sets),
+        clips=clips,
     )
+
+
+def _json_clips(value: object, where: str) -> tuple[tuple[str, str], ...]:
+    """A line's ``"clips": {"walk": "prompt", …}`` as (name, prompt) pairs, checked."""
+    if value is None:
+        return ()
+    from textmesh4d.pipeline.clips import clips_from_mapping
+
+    if isinstance(value, dict) and not all(isinstance(v, str) for v in value.values()):
+        raise ConfigError(f'{where}: "clips" maps each clip name to its prompt')
+    try:
+        return tuple((c.name, c.prompt) for c in clips_from_mapping(value, "clips"))
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def make_jobs(
@@ -228,6 +254,7 @@ def make_jobs(
                 mesh=pl.mesh,
                 overrides=(*overrides, *pl.overrides),
                 line=pl.line,
+                clips=pl.clips,
             )
             if job.name in seen:
                 raise ConfigError(
