@@ -168,18 +168,19 @@ def test_a_run_killed_after_its_first_clip_resumes_at_the_second(whole, tmp_path
     _same_files(out, whole)
 
 
-def test_a_run_stopped_inside_its_second_clip_resumes_there(whole, tmp_path, monkeypatch):
+def test_a_run_stopped_inside_its_second_clip_resumes_there(whole, tmp_path, monkeypatch, capsys):
     real = run_module._Run.dynamic_clip
 
-    def dynamic_clip(self, dynamic):
+    def dynamic_clip(self, dynamic, phase="dynamic"):
         if self.clip_runner.index == 1:
             self.live.stop_path.touch()  # the stop request: honoured after the next step
-        return real(self, dynamic)
+        return real(self, dynamic, phase)
 
     monkeypatch.setattr(run_module._Run, "dynamic_clip", dynamic_clip)
     out = tmp_path / "stopped"
     torch.manual_seed(0)
     assert main(_animate(out)) == 130  # RunStopped, as after Ctrl-C
+    assert "stopped at dynamic clip spin step 1/3" in capsys.readouterr().err
     monkeypatch.undo()
     state = read_checkpoint(out / CHECKPOINT_NAME)
     assert state["clips"]["index"] == 1 and state["dynamic"]["step"] == 1

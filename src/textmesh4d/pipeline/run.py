@@ -351,9 +351,10 @@ class _Run:
         self.enter("export")
         self.checkpoint()
 
-    def dynamic_clip(self, dynamic: DynamicStageConfig) -> torch.Tensor:
+    def dynamic_clip(self, dynamic: DynamicStageConfig, phase: str = "dynamic") -> torch.Tensor:
         """One dynamic stage with ``dynamic``'s settings and the video guidance built; its
-        (L,V,3) frames (a saved state of the stage is continued)."""
+        (L,V,3) frames (a saved state of the stage is continued). ``phase`` names it in
+        progress.json and the progress bar (``clip walk`` for a clip)."""
         cfg = self.config
         self.memory.start("dynamic")
         mesh, offsets, _ = self.dynamic_inputs()
@@ -367,7 +368,7 @@ class _Run:
         with tqdm(
             total=steps,
             initial=self.dynamic_step,
-            desc="dynamic",
+            desc=phase,
             disable=not self.progress,
             leave=False,
         ) as bar:
@@ -381,7 +382,7 @@ class _Run:
                     self.preview_dynamic()
                 if self.dynamic_step % c.every == 0:
                     self.checkpoint()
-                self.report("dynamic", self.dynamic_step, steps, record)
+                self.report(phase, self.dynamic_step, steps, record)
         with torch.no_grad():
             return self.dynamic.frames().detach().float()
 
