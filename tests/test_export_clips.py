@@ -255,3 +255,17 @@ def test_rig_command_on_a_run_directory_with_clips(tmp_path, capsys):
     diagonal = summary["error"]["diagonal"]
     err = np.abs(clips["back"].frames.double().numpy() - back_and_forth.frames.numpy()).max()
     assert err <= (summary["clips"]["back"]["max"] + 1e-5) * diagonal
+
+
+def test_convert_keeps_the_clips_in_a_glb_and_takes_the_first_elsewhere(tmp_path):
+    from textmesh4d.export import convert_sequence
+
+    clips = two_clips()
+    src = write_glb(clips, tmp_path / "clips.glb")
+    back = read_glb_clips(convert_sequence(src, tmp_path / "copy.glb", fps=6.0))
+    assert back.names == ["twist", "bend"] and back["bend"].loop
+    assert back["twist"].fps == 6.0 and back["bend"].fps == 6.0
+    assert torch.allclose(back["bend"].frames, read_glb_clips(src)["bend"].frames)
+    with pytest.warns(UserWarning, match="writing 'twist', not bend"):
+        usd = convert_sequence(src, tmp_path / "first.usda")
+    assert_same_sequence(read_usd(usd), clips["twist"])

@@ -117,20 +117,35 @@ def write_sequence(sequence: MeshSequence, path: str | Path, *, force: bool = Fa
 def convert_sequence(
     src: str | Path, dst: str | Path, *, force: bool = False, fps: float | None = None
 ) -> Path:
-    """Read ``src`` (:func:`read_sequence`) and write it to ``dst`` (:func:`write_sequence`).
+    """Read ``src`` (:func:`read_clips`) and write it to ``dst`` (:func:`write_sequence`).
 
-    ``fps`` overrides the source's frame rate.
+    ``fps`` overrides the source's frame rate. A source with several clips keeps them all
+    in a .glb destination; other formats hold one clip, so they get the first (a warning
+    names the others).
     """
+    import warnings
+
     src, dst = Path(src), Path(dst)
     if src.exists() and dst.exists() and src.resolve() == dst.resolve():
         raise ExportError(f"{dst}: the destination is the source")
     check_writable(dst, force)  # before the (possibly long) read
-    sequence = read_sequence(src)
+    clips = read_clips(src)
     if fps is not None:
-        sequence = MeshSequence(
-            sequence.mesh, sequence.frames, fps, sequence.normals, loop=sequence.loop
+        clips = MeshClips(
+            {
+                name: MeshSequence(seq.mesh, seq.frames, fps, seq.normals, loop=seq.loop)
+                for name, seq in clips.items()
+            }
         )
-    return write_sequence(sequence, dst, force=force)
+    if dst.suffix.lower() == ".glb":
+        return write_glb(clips, dst, force=force)
+    if not clips.single:
+        warnings.warn(
+            f"{dst}: {dst.suffix or 'an OBJ folder'} holds one clip; writing "
+            f"{clips.names[0]!r}, not {', '.join(clips.names[1:])}",
+            stacklevel=2,
+        )
+    return write_sequence(clips.first, dst, force=force)
 
 
 def write_all(
