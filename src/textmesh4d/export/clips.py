@@ -76,7 +76,8 @@ def same_mesh(a, b) -> bool:
 
 @dataclass
 class MeshClips:
-    """Named clips of one mesh, in order: ``MeshClips({"walk": seq_a, "jump": seq_b})``.
+    """Named clips of one mesh, in order: ``MeshClips({"walk": seq_a, "jump": seq_b})`` (or
+    a list of (name, sequence) pairs).
 
     Every clip's :attr:`MeshSequence.mesh` is the same canonical mesh (same vertices,
     faces, UVs, texture and normalization); each clip has its own frames, fps and loop.

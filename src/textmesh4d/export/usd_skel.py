@@ -182,6 +182,8 @@ def read_usd_skel(path: str | Path, clip: str | None = None) -> np.ndarray:
             source.SetTargets([found[0].GetPath()])
     anim = stage.GetPrimAtPath(source.GetTargets()[0])
     times = [int(t) for t in UsdSkel.Animation(anim).GetTranslationsAttr().GetTimeSamples()]
+    if not times:  # an animation of default values only: the stage's time range
+        times = list(range(int(stage.GetStartTimeCode()), int(stage.GetEndTimeCode()) + 1))
     loop_attr = anim.GetAttribute("textmesh4d:loop")
     loop = bool(loop_attr.Get()) if loop_attr else bool(layer_data(stage, "loop", False))
     if loop and len(times) > 1:

@@ -39,9 +39,10 @@ class ClipConfig:
             raise ConfigError(f"clip {self.name!r}: give its frames or its seconds, not both")
 
 
-def check_clips(clips: list[ClipConfig]) -> None:
+def check_clips(clips: list[ClipConfig], dynamic=None, fps: float | None = None) -> None:
     """ConfigError (one line) for a bad clip list: a name used twice or not valid, an empty
-    prompt, out-of-range frames or seconds."""
+    prompt, out-of-range frames or seconds; with the run's ``dynamic`` config and ``fps``,
+    also each clip's own dynamic config (:func:`clip_dynamic_config`)."""
     for clip in clips:
         if not isinstance(clip, ClipConfig):
             raise ConfigError(f"clips must be ClipConfig entries, got {type(clip).__name__}")
@@ -52,6 +53,9 @@ def check_clips(clips: list[ClipConfig]) -> None:
         check_clip_names([clip.name for clip in clips])
     except ExportError as exc:
         raise ConfigError(str(exc)) from None
+    if dynamic is not None:
+        for clip in clips:
+            clip_dynamic_config(dynamic, clip, fps or 24.0)
 
 
 def clip_dynamic_config(dynamic, clip: ClipConfig, fps: float):

@@ -111,7 +111,7 @@ class PipelineConfig:
     def check(self) -> None:
         if self.device != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?|mps", self.device):
             raise ConfigError(f"device={self.device!r} is not auto, cpu, cuda, cuda:N or mps")
-        check_clips(self.clips)
+        check_clips(self.clips, self.dynamic, self.export.fps)
 
 
 def paper_config() -> PipelineConfig:
