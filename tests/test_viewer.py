@@ -326,3 +326,38 @@ def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
     assert problems == []
     assert (np.abs(bent - flat).sum(-1) > 30).mean() > 0.02  # the bend clip moves the flag
     assert (np.abs(waved - bent).sum(-1) > 30).mean() > 0.02  # frame 2 of another clip
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+def test_page_skins_each_clip_of_a_rig_to_its_frames(tmp_path):
+    from textmesh4d.export.clips import MeshClips
+    from textmesh4d.export.gltf_skin import write_skinned_glb
+    from textmesh4d.export.rig import RigConfig, rig_clips
+
+    wave = waving_flag(6)
+    v = wave.mesh.vertices
+    bend = torch.stack(
+        [torch.stack([v[:, 0], v[:, 1], 0.3 * k * v[:, 0] ** 2], 1) for k in (0, 1, 2, 1)]
+    )
+    clips = MeshClips({"wave": wave, "bend": MeshSequence(wave.mesh, bend, 12.0, loop=True)})
+    rig = rig_clips(clips, RigConfig(bones=4, iterations=10, threads=1))
+    glb = write_skinned_glb(clips, rig, tmp_path / "flag_skinned.glb")
+    problems: list[str] = []
+    with serve(glb) as server, viewer_page(server.url, problems) as page:
+        assert page.evaluate("document.body.dataset.state") == "ready", page.inner_text("#status")
+        assert page.evaluate("viewer.clips") == ["wave", "bend"]
+        page.select_option("#clip", "bend")
+        assert page.evaluate("viewer.frames") == 4 and page.evaluate("viewer.loop") is True
+        page.click("#play")
+        skinned = []
+        for i in range(4):
+            page.evaluate(f"viewer.setFrame({i})")
+            skinned.append(page.evaluate("viewer.skinnedPositions()"))
+    assert problems == []
+    for i, frame in enumerate(skinned):  # bend's frames follow wave's 6 in the rig
+        canonical = np.rint(frame["canonical"]).astype(int)
+        got = np.asarray(frame["positions"])
+        assert np.abs(got - rig.frames.numpy()[6 + i][canonical]).max() < 1e-5, i

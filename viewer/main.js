@@ -75,22 +75,36 @@ function setFrame(i) {
 }
 
 function skinnedBox(root) {
-  // a skinned mesh's box at every keyframe: the bones posed by the mixer at each frame
+  // a skinned mesh's box at every keyframe of every clip: the bones posed by the mixer
   const box = new THREE.Box3();
-  for (let i = 0; i < state.frames; i++) {
-    if (state.action) {
-      state.action.time = i / state.fps;
-      state.mixer.update(0);
+  const clips = state.clips.length ? state.clips : [null];
+  clips.forEach((clip, index) => {
+    const action = clip ? state.mixer.clipAction(clip) : null;
+    const { frames, fps } = clip ? clipInfo(clip, index) : state;
+    if (action) {
+      state.mixer.stopAllAction();
+      action.play();
     }
-    root.updateMatrixWorld(true);
-    root.traverse((obj) => {
-      if (!obj.isSkinnedMesh) return;
-      obj.skeleton.update();
-      obj.computeBoundingBox(); // applies the bone transforms, in the mesh's space
-      box.union(obj.boundingBox.clone().applyMatrix4(obj.matrixWorld));
-    });
+    for (let i = 0; i < frames; i++) {
+      if (action) {
+        action.time = i / fps;
+        state.mixer.update(0);
+      }
+      root.updateMatrixWorld(true);
+      root.traverse((obj) => {
+        if (!obj.isSkinnedMesh) return;
+        obj.skeleton.update();
+        obj.computeBoundingBox(); // applies the bone transforms, in the mesh's space
+        box.union(obj.boundingBox.clone().applyMatrix4(obj.matrixWorld));
+      });
+    }
+  });
+  if (state.action) {
+    state.mixer.stopAllAction();
+    state.action.play();
+    state.action.time = 0;
+    state.mixer.update(0);
   }
-  if (state.action) state.action.time = 0, state.mixer.update(0);
   return box;
 }
 

@@ -15,6 +15,13 @@ Layout of the files written here (glTF 2.0 specification, "Binary glTF" and "Mor
   on target i and 0 elsewhere, so playback passes exactly through every frame;
 - the texture as the PBR base color (PNG embedded in the binary chunk).
 
+A looping sequence (``MeshSequence.loop``) has one more keyframe, at time L / fps, with
+frame 0's weights, and ``mesh.extras.textmesh4d.loop = true``. Several clips
+(:class:`~textmesh4d.export.clips.MeshClips`) share the mesh: the targets are every clip's
+frames in order (named ``<clip>_0000`` …), and each clip is one animation named after it
+whose weights drive its own targets (the others stay 0), with its fps and loop in its
+``extras.textmesh4d``; ``mesh.extras.textmesh4d.clips`` lists the names.
+
 The binary chunk is streamed frame by frame: a writer holds one frame of deltas at a time.
 """
 

@@ -21,6 +21,9 @@ Layout of the files written here (glTF 2.0 specification, "Skins" and "Animation
 - the texture as the PBR base color, written by the morph-target exporter's code.
 
 ``mesh.extras.textmesh4d`` records the fps and the rig's error (``rig.json`` has it all).
+A loop ends with its frame 0's joint transforms again at time L / fps; several clips share
+the skeleton and skin (one rig solved over all their frames) and have one animation each,
+named after the clip, as in the morph-target GLB.
 """
 
 from __future__ import annotations
