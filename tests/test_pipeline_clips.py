@@ -32,6 +32,7 @@ from textmesh4d.pipeline.state import read_checkpoint
 ASSETS = Path(__file__).resolve().parents[1] / "src" / "textmesh4d" / "assets"
 OVERRIDES = ["dynamic.steps=3", "threads=1", "export.formats=[glb,usd,glb-skinned]"]
 OVERRIDES += ["export.rig.bones=3", "export.rig.iterations=5", "export.rig.threads=1"]
+OVERRIDES += ["checkpoints.preview_every=2"]
 CLIPS = ["--clip", "hop=a box hopping", "--clip", "spin=a box spinning"]
 CLIPS += ["--clip-frames", "spin=3", "--clip-loop", "spin"]
 
@@ -131,6 +132,8 @@ def test_animate_with_clips_writes_one_glb_and_a_usd_per_clip(whole):
     rig = json.loads((whole / "animation_rig.json").read_text())
     assert [c["frames"] for c in rig["clips"].values()] == [4, 3]
     assert (whole / "checkpoints" / "clip_hop.pt").is_file()
+    previews = sorted(p.name for p in (whole / "previews").glob("dynamic_*.png"))
+    assert previews and all(n.startswith(("dynamic_hop_", "dynamic_spin_")) for n in previews)
 
 
 class _Killed(Exception):
@@ -171,10 +174,10 @@ def test_a_run_killed_after_its_first_clip_resumes_at_the_second(whole, tmp_path
 def test_a_run_stopped_inside_its_second_clip_resumes_there(whole, tmp_path, monkeypatch, capsys):
     real = run_module._Run.dynamic_clip
 
-    def dynamic_clip(self, dynamic, phase="dynamic"):
+    def dynamic_clip(self, dynamic, clip=None):
         if self.clip_runner.index == 1:
             self.live.stop_path.touch()  # the stop request: honoured after the next step
-        return real(self, dynamic, phase)
+        return real(self, dynamic, clip)
 
     monkeypatch.setattr(run_module._Run, "dynamic_clip", dynamic_clip)
     out = tmp_path / "stopped"

@@ -90,7 +90,7 @@ class ClipRunner:
                 # a clip starting afresh: the random state where the run left it, before the
                 # stage is built (as in a run that never stopped)
                 run._resume_rng()
-            frames = run.dynamic_clip(self.dynamic_config(self.index), f"clip {clip.name}")
+            frames = run.dynamic_clip(self.dynamic_config(self.index), clip.name)
             saved = {"frames": frames.cpu(), "history": list(run.dynamic_history)}
             path = run.run.path_for(clip_checkpoint_name(clip.name))
             write_with(path, lambda tmp, s=saved: torch.save(s, tmp))

@@ -351,11 +351,12 @@ class _Run:
         self.enter("export")
         self.checkpoint()
 
-    def dynamic_clip(self, dynamic: DynamicStageConfig, phase: str = "dynamic") -> torch.Tensor:
+    def dynamic_clip(self, dynamic: DynamicStageConfig, clip: str | None = None) -> torch.Tensor:
         """One dynamic stage with ``dynamic``'s settings and the video guidance built; its
-        (L,V,3) frames (a saved state of the stage is continued). ``phase`` names it in
-        progress.json and the progress bar (``clip walk`` for a clip)."""
+        (L,V,3) frames (a saved state of the stage is continued). A ``clip`` is named in
+        progress.json and the progress bar (``clip walk``) and in its previews' names."""
         cfg = self.config
+        phase = "dynamic" if clip is None else f"clip {clip}"
         self.memory.start("dynamic")
         mesh, offsets, _ = self.dynamic_inputs()
         self.dynamic = DynamicStage(mesh, self.guidance_video, dynamic, static_offsets=offsets)
@@ -379,7 +380,7 @@ class _Run:
                 bar.set_postfix(loss=f"{record['total']:.4g}", refresh=False)
                 bar.update(1)
                 if c.preview_every and self.dynamic_step % c.preview_every == 0:
-                    self.preview_dynamic()
+                    self.preview_dynamic(clip)
                 if self.dynamic_step % c.every == 0:
                     self.checkpoint()
                 self.report(phase, self.dynamic_step, steps, record)
@@ -387,7 +388,7 @@ class _Run:
             return self.dynamic.frames().detach().float()
 
     @torch.no_grad()
-    def preview_dynamic(self) -> None:
+    def preview_dynamic(self, clip: str | None = None) -> None:
         from textmesh4d.render import render
 
         assert self.dynamic is not None
@@ -406,7 +407,8 @@ class _Run:
             uv_faces=m.uv_faces,
             texture=m.texture,
         )
-        _save_png(self.run.path_for(f"previews/dynamic_{self.dynamic_step:06d}.png"), out.rgb)
+        stem = "dynamic" if clip is None else f"dynamic_{clip}"
+        _save_png(self.run.path_for(f"previews/{stem}_{self.dynamic_step:06d}.png"), out.rgb)
 
     def run_export(self) -> dict[str, Path]:
         from safetensors.torch import save_file
