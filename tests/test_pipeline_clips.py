@@ -267,3 +267,22 @@ def test_the_app_takes_a_clips_field(tmp_path):
         assert [c.name for c in clips_from_options(given)] == ["walk", "jump"]
     finally:
         queue.close()
+
+
+def test_generate_with_clips_runs_the_static_stage_once(tmp_path):
+    out = tmp_path / "gen"
+    args = ["generate", "a box", "--clip", "a=a box hopping", "--clip", "b=a box spinning"]
+    args += ["--preset", "cpu-tiny", "--out", str(out), "--quiet"]
+    for item in ("dynamic.steps=2", "threads=1", "export.formats=glb"):
+        args += ["--set", item]
+    assert main(args) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["prompt"] == "a box" and [c["name"] for c in config["clips"]] == ["a", "b"]
+    assert (out / "canonical.glb").is_file()  # the static stage's mesh, made once
+    clips = read_glb_clips(out / "animation.glb")
+    assert clips.names == ["a", "b"]
+    result = load_file(out / RESULT_NAME)
+    # both clips deform the one canonical mesh
+    assert torch.equal(clips["a"].mesh.faces, clips["b"].mesh.faces)
+    assert result["frames_a"].shape == result["frames_b"].shape
+    assert not torch.equal(result["frames_a"], result["frames_b"])
