@@ -269,3 +269,27 @@ def test_convert_keeps_the_clips_in_a_glb_and_takes_the_first_elsewhere(tmp_path
     with pytest.warns(UserWarning, match="writing 'twist', not bend"):
         usd = convert_sequence(src, tmp_path / "first.usda")
     assert_same_sequence(read_usd(usd), clips["twist"])
+
+
+def test_rig_command_on_a_run_with_a_usd_per_clip(tmp_path, capsys):
+    from textmesh4d.cli import main
+
+    scene = load_scene("flapping", 4)
+    clips = MeshClips(
+        {
+            "flap": MeshSequence(scene.mesh, scene.gt_frames, fps=10.0),
+            "back": MeshSequence(scene.mesh, scene.gt_frames.flip(0).clone(), fps=10.0),
+        }
+    )
+    run = tmp_path / "run"
+    write_all(clips, run, formats=("usd",))  # no GLB: the rig reads each clip's USD
+    (run / "config.json").write_text(json.dumps({"clips": [{"name": "flap"}, {"name": "back"}]}))
+    out = tmp_path / "bird.usda"
+    args = ["rig", str(run), "--out", str(out), "--bones", "3", "--iterations", "8"]
+    assert main([*args, "--threads", "1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert list(summary["clips"]) == ["flap", "back"] and summary["frames"] == 8
+    assert usd_skel_clips(out) == ["flap", "back"]
+    back = read_usd_skel(out, "back")
+    err = np.linalg.norm(back - clips["back"].frames.numpy(), axis=-1).max()
+    assert err <= (summary["clips"]["back"]["max"] + 1e-5) * summary["error"]["diagonal"]

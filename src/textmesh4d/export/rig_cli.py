@@ -38,6 +38,8 @@ def load_rig_input(path: Path):
     path = Path(path)
     if path.is_dir() and any((path / m).exists() for m in RUN_MARKERS):
         found = next((path / n for n in RUN_ANIMATIONS if (path / n).exists()), None)
+        if found is None and (clips := _run_clip_files(path)):
+            return clips
         if found is None:
             raise ExportError(
                 f"{path}: a run directory with no {', '.join(RUN_ANIMATIONS[:2])} or "
@@ -45,6 +47,27 @@ def load_rig_input(path: Path):
             )
         path = found
     return read_clips(path)
+
+
+def _run_clip_files(run: Path):
+    """The clips of a run with several and no ``animation.glb``: each clip's
+    ``animation_<clip>.usd`` (or .usdc/.usda, or ``_obj/``), named as in its config.json;
+    None for a run of one clip."""
+    from textmesh4d.export.clips import MeshClips
+    from textmesh4d.export.convert import read_sequence
+
+    try:
+        names = [c["name"] for c in json.loads((run / "config.json").read_text())["clips"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    sequences = {}
+    for name in names:
+        found = [run / f"animation_{name}{s}" for s in (".usd", ".usdc", ".usda", "_obj")]
+        found = [f for f in found if f.exists()]
+        if not found:
+            return None
+        sequences[name] = read_sequence(found[0])
+    return MeshClips(sequences) if sequences else None
 
 
 def rig_command(
