@@ -286,3 +286,19 @@ def test_generate_with_clips_runs_the_static_stage_once(tmp_path):
     assert torch.equal(clips["a"].mesh.faces, clips["b"].mesh.faces)
     assert result["frames_a"].shape == result["frames_b"].shape
     assert not torch.equal(result["frames_a"], result["frames_b"])
+
+
+def test_the_video_prior_of_several_clips_is_loaded_once():
+    from textmesh4d.guidance.registry import build_guidances
+    from textmesh4d.pipeline import cpu_tiny_config
+
+    video = cpu_tiny_config().priors.video
+    walk, jump = build_guidances(video, ["a corgi walking", "a corgi jumping"])
+    assert walk.components.unet is jump.components.unet  # one set of weights
+    assert walk.components.vae is jump.components.vae
+    assert walk.components.text_encoder is None and jump.components.text_encoder is None
+    assert not torch.equal(walk.prompts.text, jump.prompts.text)  # each its own prompt
+    (alone,) = build_guidances(video, ["a corgi jumping"])
+    assert torch.equal(alone.prompts.text, jump.prompts.text)  # as if built on its own
+    with pytest.raises(ConfigError):
+        build_guidances(video, ["a corgi walking", "  "])
