@@ -3,7 +3,8 @@
 Stable element ids (for tests and users' own automation): ``prompt``, ``preset``, ``seed``,
 ``frames``, ``generate``, ``stop``, ``progress`` (a text containing ``done`` when the job has
 finished and ``failed: <error>`` when it failed), ``preview``, ``viewer``, ``downloads``,
-``runs``; also ``overrides`` (the advanced ``--set`` box), ``mesh``, ``animate-prompt`` and
+``runs``; also ``overrides`` (the advanced ``--set`` box), ``clips`` (one ``NAME=PROMPT`` a
+line: named clips), ``mesh``, ``animate-prompt`` and
 ``animate`` (Animate), ``run-choice``, ``open-run``, ``resume-run``, ``refresh-runs`` (Runs),
 ``sheet``, ``video``, ``metrics`` and ``priors-note``; ``window``, ``loop`` and ``seconds``
 (the clip options ``--window``, ``--loop``, ``--seconds``, entered as overrides before the
@@ -137,14 +138,19 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         line = job_line(job.run_dir, job.status, queue.position(job.id), job.device)
         return [{"job": job.id}, *cleared(line)]
 
-    def on_generate(prompt, preset, seed, frames, overrides, window, loop, seconds):
+    def on_generate(prompt, preset, seed, frames, overrides, window, loop, seconds, clips):
         return start(
             lambda: submitter.generate(
-                prompt, preset, seed, frames, _with_clip(overrides, frames, window, loop, seconds)
-            )
+                prompt,
+                preset,
+                seed,
+                frames,
+                _with_clip(overrides, frames, window, loop, seconds),
+                clips,
+            )  # fmt: skip
         )
 
-    def on_animate(upload, prompt, preset, seed, frames, overrides, window, loop, seconds):
+    def on_animate(upload, prompt, preset, seed, frames, overrides, window, loop, seconds, clips):
         name = Path(upload).name if upload else None
         return start(
             lambda: submitter.animate(
@@ -155,6 +161,7 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
                 frames,
                 _with_clip(overrides, frames, window, loop, seconds),
                 name,
+                clips=clips,
             )  # fmt: skip
         )
 
@@ -231,6 +238,13 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
                 placeholder="dynamic.steps=100\nexport.formats=glb,usd,obj,mp4,png",
                 elem_id="overrides",
             )
+        with gr.Accordion("Clips: one NAME=PROMPT a line (a dynamic stage each)", open=False):
+            clips = gr.Textbox(
+                lines=3,
+                show_label=False,
+                placeholder="walk=a corgi walking\njump=a corgi jumping",
+                elem_id="clips",
+            )
         with gr.Tabs():
             with gr.Tab("Generate"):
                 prompt = gr.Textbox(
@@ -287,7 +301,7 @@ def build_page(config: AppConfig, queue: JobQueue, submitter: Submitter):
         timer = gr.Timer(config.poll_seconds)
 
         shown = [progress, preview, viewer, sheet, video, metrics, files]
-        settings = [preset, seed, frames, overrides, window, loop, seconds]
+        settings = [preset, seed, frames, overrides, window, loop, seconds, clips]
         generate.click(on_generate, [prompt, *settings], [state, *shown])
         prompt.submit(on_generate, [prompt, *settings], [state, *shown])
         animate.click(on_animate, [mesh, motion, *settings], [state, *shown])

@@ -90,7 +90,8 @@ class DynamicStageConfig:
     start) or ``stride`` (starts W−1 apart) (:mod:`textmesh4d.dynamic.windows`)."""
     loop: bool = False
     """The animation is a cycle: windows wrap mod L (the guidance sees frame L−1 → 0 as
-    any other pair) and the smoothness couples frame L−1 with frame 0. Needs L ≥ 3."""
+    any other pair), the smoothness couples frame L−1 with frame 0, and the exports mark and
+    play it as a loop. Needs L ≥ 3."""
     resolution: int = param(64, ge=8)
     """Render size (square, pixels) of every training view."""
     steps: int = param(300, ge=0)

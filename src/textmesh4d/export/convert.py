@@ -19,6 +19,11 @@ errors go to ``<stem>_rig.json``; they are not in :data:`FORMATS`, so only a cal
 names them writes them. ``fbx`` and ``abc`` need Blender (:mod:`.blender`) and are written
 only when named: FBX from the skinned GLB when a rig is asked for (the armature, a take
 per animation), else from the morph GLB (shape keys); Alembic from the morph GLB.
+
+Several clips (:class:`~textmesh4d.export.clips.MeshClips`): the GLB, the rig formats and
+the rig JSON and the FBX are shared (one GLB with an animation per clip, one skeleton and
+skin, one FBX with a take per clip), the other formats are written per clip with stem ``<stem>_<clip>`` (``animation_walk.usd``,
+``animation_walk.gif`` …). One clip writes the names of the table.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from typing import TYPE_CHECKING
 
 from textmesh4d.errors import ExportError
 from textmesh4d.export.blender import Blender, blender_export, blender_exports, find_blender
-from textmesh4d.export.gltf import read_glb, write_glb
+from textmesh4d.export.clips import MeshClips
+from textmesh4d.export.gltf import read_glb, read_glb_clips, write_glb
 from textmesh4d.export.obj_sequence import read_obj_sequence, write_obj_sequence
 from textmesh4d.export.sequence import MeshSequence
 from textmesh4d.export.usd import USD_SUFFIXES, read_usd, texture_path, write_usd
@@ -46,6 +52,8 @@ RIG_FORMATS = ("glb-skinned", "usd-skel")
 """The rig exports (skinning decomposition, :mod:`.rig`): written only when named."""
 BLENDER_FORMATS = ("fbx", "abc")
 """Written by Blender's exporters (:mod:`.blender`): only when named."""
+SHARED_FORMATS = ("glb", "glb-skinned", "usd-skel", "fbx")
+"""Formats that hold every clip in one file; the others are written once per clip."""
 KNOWN_FORMATS = FORMATS + RIG_FORMATS + BLENDER_FORMATS
 """Every format :func:`write_all` knows."""
 READABLE = "a .glb file, a .usd/.usdc/.usda file or a folder of .obj frames"
@@ -85,12 +93,22 @@ def read_sequence(path: str | Path) -> MeshSequence:
     raise ExportError(f"{path}: cannot read {suffix or 'this'} files; give {READABLE}")
 
 
+def read_clips(path: str | Path) -> MeshClips:
+    """Read every clip of a .glb (:func:`~textmesh4d.export.gltf.read_glb_clips`); other
+    formats hold one clip, read as :func:`read_sequence` reads it."""
+    path = Path(path)
+    if path.suffix.lower() == ".glb" and path.is_file():
+        return read_glb_clips(path)
+    return MeshClips.of(read_sequence(path))
+
+
 def write_sequence(
-    sequence: MeshSequence, path: str | Path, *, force: bool = False, blender=None
+    sequence: MeshSequence | MeshClips, path: str | Path, *, force: bool = False, blender=None
 ) -> Path:
     """Write ``sequence`` in the format ``path`` names: .glb, .usd/.usdc/.usda, .mp4, .gif,
     .png (contact sheet), .fbx, .abc (Blender: ``blender`` a path or a found
-    :class:`~.blender.Blender`), or a folder (no extension) of OBJ frames."""
+    :class:`~.blender.Blender`), or a folder (no extension) of OBJ frames. Clips are kept
+    by .glb, .fbx and .abc (one Alembic file per clip); the other formats take one clip."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix in (".fbx", ".abc"):
@@ -124,11 +142,15 @@ def convert_sequence(
     fps: float | None = None,
     blender=None,
 ) -> Path:
-    """Read ``src`` (:func:`read_sequence`) and write it to ``dst`` (:func:`write_sequence`).
+    """Read ``src`` (:func:`read_clips`) and write it to ``dst`` (:func:`write_sequence`).
 
-    ``fps`` overrides the source's frame rate. A .glb into .fbx/.abc goes to Blender as it
-    is (a skinned GLB stays a rig); ``blender`` as in :func:`write_sequence`.
+    ``fps`` overrides the source's frame rate. A source with several clips keeps them all
+    in a .glb, .fbx or .abc destination; other formats hold one clip, so they get the first
+    (a warning names the others). A .glb into .fbx/.abc goes to Blender as it is (a skinned
+    GLB stays a rig); ``blender`` as in :func:`write_sequence`.
     """
+    import warnings
+
     src, dst = Path(src), Path(dst)
     if src.exists() and dst.exists() and src.resolve() == dst.resolve():
         raise ExportError(f"{dst}: the destination is the source")
@@ -137,10 +159,23 @@ def convert_sequence(
         blender = _blender(blender)  # before any work
         if src.suffix.lower() == ".glb" and src.is_file():
             return blender_export(src, dst, fps=fps, force=force, blender=blender)[0]
-    sequence = read_sequence(src)
+    clips = read_clips(src)
     if fps is not None:
-        sequence = MeshSequence(sequence.mesh, sequence.frames, fps, sequence.normals)
-    return write_sequence(sequence, dst, force=force, blender=blender)
+        clips = MeshClips(
+            {
+                name: MeshSequence(seq.mesh, seq.frames, fps, seq.normals, loop=seq.loop)
+                for name, seq in clips.items()
+            }
+        )
+    if dst.suffix.lower() in (".glb", ".fbx", ".abc"):
+        return write_sequence(clips, dst, force=force, blender=blender)
+    if not clips.single:
+        warnings.warn(
+            f"{dst}: {dst.suffix or 'an OBJ folder'} holds one clip; writing "
+            f"{clips.names[0]!r}, not {', '.join(clips.names[1:])}",
+            stacklevel=2,
+        )
+    return write_sequence(clips.first, dst, force=force)
 
 
 def _blender(blender):
@@ -149,7 +184,7 @@ def _blender(blender):
 
 
 def write_all(
-    sequence: MeshSequence,
+    animation: MeshSequence | MeshClips,
     folder: str | Path,
     *,
     formats: Sequence[str] = FORMATS,
@@ -159,13 +194,15 @@ def write_all(
     rig: RigConfig | None = None,
     blender=None,
 ) -> dict[str, Path]:
-    """Write ``sequence`` into ``folder`` in each of ``formats`` (see the module table).
+    """Write a sequence (or a set of clips) into ``folder`` in each of ``formats`` (see the
+    module table).
 
     Every output is checked before anything is written, so an existing file without
     ``force`` fails fast and leaves the folder as it was; so is Blender, for fbx and abc
-    (``blender`` as in :func:`write_sequence`). The MP4 and GIF share one rendering pass;
-    ``preview`` sets how previews are rendered; ``rig`` how the rig formats decompose the
-    motion (one decomposition for both, and the FBX's armature). Returns {format: path}.
+    (``blender`` as in :func:`write_sequence`). The MP4 and GIF share one rendering pass; ``preview`` sets how previews are rendered; ``rig`` how the rig formats
+    decompose the motion (one decomposition for both and the FBX's armature, over every
+    clip's frames). Returns
+    {format: path}; with several clips the per-clip formats are keyed ``"usd:walk"`` ….
     """
     from textmesh4d.export.preview import write_contact_sheet, write_videos
 
@@ -175,70 +212,101 @@ def write_all(
         raise ExportError(
             f"unknown export format {unknown[0]!r}; choose from {', '.join(KNOWN_FORMATS)}"
         )
-    paths = {fmt: output_path(folder, fmt, stem) for fmt in KNOWN_FORMATS if fmt in formats}
-    textured = sequence.mesh.texture is not None
-    side_files = [texture_path(paths[f]) for f in ("usd", "usd-skel") if f in paths and textured]
+    clips = MeshClips.of(animation)
+    # clip name → (its files' stem, its key suffix in the returned dict)
+    per_clip = {name: (f"{stem}_{name}", f":{name}") for name in clips}
+    if clips.single:
+        per_clip = {name: (stem, "") for name in clips}
+    paths: dict[str, Path] = {}
+    for fmt in (f for f in KNOWN_FORMATS if f in formats):
+        if fmt in SHARED_FORMATS:
+            paths[fmt] = output_path(folder, fmt, stem)
+        else:
+            for clip_stem, key in per_clip.values():
+                paths[fmt + key] = output_path(folder, fmt, clip_stem)
+    textured = clips.mesh.texture is not None
+    usd_like = [k for k in paths if k.split(":")[0] in ("usd", "usd-skel")]
+    side_files = [texture_path(paths[k]) for k in usd_like if textured]
     if any(f in paths for f in RIG_FORMATS):
         side_files.append(folder / f"{stem}_rig.json")
-    for path in [*paths.values(), *side_files]:
+    every = [*paths.values(), *side_files]
+    if len(set(every)) != len(every):
+        raise ExportError("two exports would share a file name; rename the clips")
+    for path in every:
         check_writable(path, force)
-    if any(f in paths for f in BLENDER_FORMATS):
+    if any(k.split(":")[0] in BLENDER_FORMATS for k in paths):
         blender = _blender(blender)
     folder.mkdir(parents=True, exist_ok=True)
-    writers = {"glb": write_glb, "usd": write_usd, "obj": write_obj_sequence}
-    for fmt, path in paths.items():
-        if fmt in writers:
-            writers[fmt](sequence, path, force=force)
-    if "png" in paths:
-        write_contact_sheet(sequence, paths["png"], config=preview, force=force)
-    videos = [paths[f] for f in ("mp4", "gif") if f in paths]
-    if videos:
-        write_videos(sequence, videos, config=preview, force=force)
+    if "glb" in paths:
+        write_glb(animation, paths["glb"], force=force)
+    writers = {"usd": write_usd, "obj": write_obj_sequence}
+    for name, (_, key) in per_clip.items():
+        sequence = clips[name]
+        for fmt, writer in writers.items():
+            if fmt + key in paths:
+                writer(sequence, paths[fmt + key], force=force)
+        if "png" + key in paths:
+            write_contact_sheet(sequence, paths["png" + key], config=preview, force=force)
+        videos = [paths[f + key] for f in ("mp4", "gif") if f + key in paths]
+        if videos:
+            write_videos(sequence, videos, config=preview, force=force)
     rigged = {f: paths[f] for f in RIG_FORMATS if f in paths}
     solved = None
     if rigged:
-        solved = write_rigs(sequence, rigged, rig, folder / f"{stem}_rig.json", force=force)
-    if any(f in paths for f in BLENDER_FORMATS):
-        write_blender_formats(sequence, paths, solved, blender, force=force)
+        solved = write_rigs(animation, rigged, rig, folder / f"{stem}_rig.json", force=force)
+    blended = {f: output_path(folder, f, stem) for f in BLENDER_FORMATS if f in formats}
+    if blended:
+        write_blender_formats(animation, paths, blended, solved, blender, force=force)
     return paths
 
 
-def write_blender_formats(sequence, paths: dict[str, Path], rig, blender, *, force=False):
-    """Write ``paths``' fbx and abc with Blender from the GLBs in ``paths`` (written first),
-    or from ones made for it: the skinned GLB of ``rig`` for the FBX when there is a rig."""
+def write_blender_formats(
+    animation: MeshSequence | MeshClips,
+    paths: dict[str, Path],
+    outputs: dict[str, Path],
+    rig,
+    blender,
+    *,
+    force: bool = False,
+) -> None:
+    """Write ``outputs``' fbx and abc (``<stem>.abc`` splits into ``<stem>_<clip>.abc`` for
+    several clips) with Blender, in one process, from the GLBs in ``paths`` (written
+    first) or from ones made for it: the skinned GLB of ``rig`` for the FBX when there is
+    a rig."""
     from textmesh4d.export.gltf_skin import write_skinned_glb
 
     with tempfile.TemporaryDirectory(prefix="textmesh4d-") as tmp:
         morph = paths.get("glb")
         if morph is None:
-            morph = write_glb(sequence, Path(tmp) / "morph.glb")
+            morph = write_glb(animation, Path(tmp) / "morph.glb")
         skinned = paths.get("glb-skinned")
         if skinned is None and rig is not None:
-            skinned = write_skinned_glb(sequence, rig, Path(tmp) / "skinned.glb")
+            skinned = write_skinned_glb(animation, rig, Path(tmp) / "skinned.glb")
         sources = {"fbx": skinned or morph, "abc": morph}
-        pairs = [(sources[f], paths[f]) for f in BLENDER_FORMATS if f in paths]
-        blender_exports(pairs, force=force, blender=blender)  # one Blender process
+        pairs = [(sources[f], out) for f, out in outputs.items()]
+        blender_exports(pairs, force=force, blender=blender)
 
 
 def write_rigs(
-    sequence: MeshSequence,
+    animation: MeshSequence | MeshClips,
     paths: dict[str, Path],
     config: RigConfig | None,
     summary: Path,
     *,
     force: bool = False,
 ):
-    """Decompose ``sequence`` once and write it in each rig format of ``paths``
-    (``glb-skinned``, ``usd-skel``) and its summary JSON at ``summary``; returns the rig."""
+    """Decompose ``animation`` once (every clip's frames together) and write it in each rig
+    format of ``paths`` (``glb-skinned``, ``usd-skel``) and its summary JSON at
+    ``summary`` (with the error per clip); returns the rig."""
     from textmesh4d.export.gltf_skin import write_skinned_glb
-    from textmesh4d.export.rig import rig_sequence, write_rig_json
+    from textmesh4d.export.rig import rig_clips, write_rig_json
     from textmesh4d.export.usd_skel import write_usd_skel
 
     for path in [*paths.values(), summary]:
         check_writable(path, force)
-    rig = rig_sequence(sequence, config)
+    rig = rig_clips(MeshClips.of(animation), config)
     writers = {"glb-skinned": write_skinned_glb, "usd-skel": write_usd_skel}
     for fmt, path in paths.items():
-        writers[fmt](sequence, rig, path, force=force)
+        writers[fmt](animation, rig, path, force=force)
     write_rig_json(rig, summary, {f: p.name for f, p in paths.items()})
     return rig

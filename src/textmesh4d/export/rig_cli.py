@@ -2,6 +2,8 @@
 
 INPUT is a run directory (its ``animation.glb``, ``animation.usd`` or ``animation_obj/``),
 an animated GLB, a USD file or a folder of OBJ frames; OUT's extension picks the format.
+A GLB (or run) with several clips gives one skeleton and one skin for all of them, with an
+animation per clip, and the error per clip.
 The decomposition's sizes and errors are printed and written to ``OUT_STEM.json`` beside
 OUT (``character.glb`` → ``character.json``), so several rigs can share a folder.
 """
@@ -35,19 +37,43 @@ def summary_path_for(out: Path) -> Path:
 
 
 def load_rig_input(path: Path):
-    """The :class:`MeshSequence` of a run directory, an animation file or an OBJ folder."""
-    from textmesh4d.export.convert import read_sequence
+    """The clips (:class:`~textmesh4d.export.clips.MeshClips`) of a run directory, an
+    animation file or an OBJ folder (one clip unless a GLB holds several)."""
+    from textmesh4d.export.convert import read_clips
 
     path = Path(path)
     if path.is_dir() and any((path / m).exists() for m in RUN_MARKERS):
         found = next((path / n for n in RUN_ANIMATIONS if (path / n).exists()), None)
+        if found is None and (clips := _run_clip_files(path)):
+            return clips
         if found is None:
             raise ExportError(
                 f"{path}: a run directory with no {', '.join(RUN_ANIMATIONS[:2])} or "
                 "animation_obj/ (export.formats must include glb, usd or obj)"
             )
         path = found
-    return read_sequence(path)
+    return read_clips(path)
+
+
+def _run_clip_files(run: Path):
+    """The clips of a run with several and no ``animation.glb``: each clip's
+    ``animation_<clip>.usd`` (or .usdc/.usda, or ``_obj/``), named as in its config.json;
+    None for a run of one clip."""
+    from textmesh4d.export.clips import MeshClips
+    from textmesh4d.export.convert import read_sequence
+
+    try:
+        names = [c["name"] for c in json.loads((run / "config.json").read_text())["clips"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    sequences = {}
+    for name in names:
+        found = [run / f"animation_{name}{s}" for s in (".usd", ".usdc", ".usda", "_obj")]
+        found = [f for f in found if f.exists()]
+        if not found:
+            return None
+        sequences[name] = read_sequence(found[0])
+    return MeshClips(sequences) if sequences else None
 
 
 def rig_command(
@@ -88,7 +114,7 @@ def rig_command(
     import dataclasses
 
     from textmesh4d.config import validate
-    from textmesh4d.export.rig import RigConfig, rig_sequence, write_rig_json
+    from textmesh4d.export.rig import RigConfig, rig_clips, write_rig_json
     from textmesh4d.export.usd import texture_path
     from textmesh4d.fileio import check_writable
 
@@ -102,10 +128,10 @@ def rig_command(
     summary_path = summary_path_for(out)
     for path in (out, summary_path):
         check_writable(path, force)
-    sequence = load_rig_input(input)
+    sequence = load_rig_input(input)  # every clip
     if suffix != ".glb" and sequence.mesh.texture is not None:
         check_writable(texture_path(out), force)
-    rig = rig_sequence(sequence, config, progress=not json_output)
+    rig = rig_clips(sequence, config, progress=not json_output)
     if suffix == ".glb":
         from textmesh4d.export.gltf_skin import write_skinned_glb
 
@@ -128,4 +154,9 @@ def rig_command(
         f"error: RMSE {100 * err.rmse:.3g} % of the bounding-box diagonal ({err.diagonal:.4g}), "
         f"max {100 * err.max:.3g} % (frame {worst})"
     )
+    for name, clip in rig.clip_errors().items():
+        typer.echo(
+            f"  clip {name}: {clip['frames']} frames, RMSE {100 * clip['rmse']:.3g} %, "
+            f"max {100 * clip['max']:.3g} %"
+        )
     typer.echo(f"wrote {out} and {summary_path}")
