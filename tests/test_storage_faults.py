@@ -151,7 +151,9 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_last_one_and_resume_finishes(
     last = read_checkpoint(out / "checkpoints" / "latest.pt")  # the previous one, whole
     assert last["stage"] == "dynamic" and "dynamic" not in last  # taken as the stage began
     assert not [p for p in out.rglob(".*") if ".tmp" in p.name]
+    assert read_progress(out)["state"] == "failed"  # small enough to be written under the limit
     assert main(["generate", "--resume", str(out), "--quiet"]) == 0
+    assert read_progress(out)["state"] == "done"
     same_result(reference, out)
 
 

@@ -60,14 +60,23 @@ class ExportSettings:
     """What a job writes besides its config and metrics."""
 
     formats: tuple[str, ...] = ("glb", "usd", "mp4", "gif", "png")
-    """Export formats (see :mod:`textmesh4d.export`): glb, usd, obj, mp4, gif, png, and the
-    rigs glb-skinned, usd-skel (skinning decomposition with the default RigConfig)."""
+    """Export formats (see :mod:`textmesh4d.export`): glb, usd, obj, mp4, gif, png, the
+    rigs glb-skinned, usd-skel (skinning decomposition with the default RigConfig), and
+    fbx, abc (written by Blender)."""
     fps: float = param(12.0, gt=0)
     """Playback rate of the animation, frames per second."""
     preview_loops: int = param(3, ge=1)
     """How many times the MP4/GIF preview plays the loop during its one camera turn."""
     preview_resolution: int = param(256, ge=16)
     """Size (pixels) of the MP4/GIF preview and contact sheet images."""
+    blender: str = ""
+    """Blender for the ``fbx``/``abc`` formats: an executable or a Python that imports bpy
+    ("": $TEXTMESH4D_BLENDER, else the sidecar of `textmesh4d blender install`)."""
+
+    def check(self) -> None:
+        from textmesh4d.export.convert import check_formats
+
+        check_formats(self.formats, self.blender)
 
 
 @dataclass
@@ -291,17 +300,22 @@ def _export(
     """Write the animation (and previews); OBJ frames alone when the exporters cannot load."""
     try:
         from textmesh4d.export import MeshSequence, PreviewConfig, write_all
-        from textmesh4d.export.convert import RIG_FORMATS
     except ImportError as exc:  # a broken optional dependency (e.g. usd-core) must not lose the fit
         warnings.warn(f"exporters unavailable ({exc}); writing OBJ frames only", stacklevel=2)
         return {"obj": _write_obj_frames(run, mesh, frames, force)}
     sequence = MeshSequence(mesh, frames, fps=settings.fps, loop=loop)
     preview = PreviewConfig(resolution=settings.preview_resolution, progress=progress)
-    assets = [f for f in settings.formats if f in ("glb", "usd", "obj", "png", *RIG_FORMATS)]
     videos = [f for f in settings.formats if f in ("mp4", "gif")]
+    assets = [f for f in settings.formats if f not in videos]
     try:
         outputs = write_all(
-            sequence, run.path, formats=assets, force=force, stem=ANIMATION_STEM, preview=preview
+            sequence,
+            run.path,
+            formats=assets,
+            force=force,
+            stem=ANIMATION_STEM,
+            preview=preview,
+            blender=settings.blender or None,
         )
         if videos:
             # the preview plays the loop several times while the camera turns once

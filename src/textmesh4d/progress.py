@@ -7,9 +7,10 @@ optimization step and at every phase change::
      "losses": {"loss": 0.41, "eikonal": 0.02}, "elapsed_seconds": 12.5,
      "remaining_seconds": 4.1, "updated": 1766380000.0, "pid": 4242}
 
-``state`` is ``running``, then ``done`` (finished), ``stopped`` (a stop request was honoured) or
+``state`` is ``running``, then ``done`` (finished), ``stopped`` (a stop request was honoured),
 ``interrupted`` (Ctrl-C / SIGINT: the stage, phase and step are where it stopped; the run
-resumes from its last checkpoint, at or before that step).
+resumes from its last checkpoint, at or before that step) or ``failed`` (a write failed for
+want of storage, where progress.json itself could still be written; ``--resume`` continues).
 ``elapsed_seconds`` is the run's wall time summed over resumes; ``remaining_seconds`` is the
 current loop's estimate (its steps left times its mean step time in this execution; ``null``
 before a step has been timed, and for phases without steps).

@@ -33,7 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from textmesh4d.errors import ExportError
+from textmesh4d.errors import ConfigError, ExportError
 from textmesh4d.export.blender import Blender, blender_export, blender_exports, find_blender
 from textmesh4d.export.clips import MeshClips
 from textmesh4d.export.gltf import read_glb, read_glb_clips, write_glb
@@ -57,6 +57,18 @@ SHARED_FORMATS = ("glb", "glb-skinned", "usd-skel", "fbx")
 KNOWN_FORMATS = FORMATS + RIG_FORMATS + BLENDER_FORMATS
 """Every format :func:`write_all` knows."""
 READABLE = "a .glb file, a .usd/.usdc/.usda file or a folder of .obj frames"
+
+
+def check_formats(formats: Sequence[str], blender: str | None = None) -> None:
+    """A config's ``export.formats`` before any work: an unknown format, or fbx/abc with no
+    Blender found (``blender`` as in :func:`.blender.find_blender`), is one ConfigError line."""
+    unknown = [f for f in formats if f not in KNOWN_FORMATS]
+    if unknown:
+        raise ConfigError(
+            f"export.formats: unknown format {unknown[0]!r} (known: {', '.join(KNOWN_FORMATS)})"
+        )
+    if any(f in BLENDER_FORMATS for f in formats):
+        find_blender(blender or None)  # one line naming the ways to get one
 
 
 def output_path(folder: Path, fmt: str, stem: str) -> Path:

@@ -16,7 +16,7 @@ from pathlib import Path
 from textmesh4d.config import apply_overrides, param, validate
 from textmesh4d.dynamic.stage import DynamicStageConfig
 from textmesh4d.errors import ConfigError
-from textmesh4d.export.convert import BLENDER_FORMATS, FORMATS, KNOWN_FORMATS
+from textmesh4d.export.convert import FORMATS, check_formats
 from textmesh4d.export.preview import PreviewConfig
 from textmesh4d.export.rig import RigConfig
 from textmesh4d.guidance.clip_score import CLIPScoreConfig
@@ -43,15 +43,7 @@ class ExportConfig:
     ("": $TEXTMESH4D_BLENDER, else the sidecar of `textmesh4d blender install`)."""
 
     def check(self) -> None:
-        unknown = [f for f in self.formats if f not in KNOWN_FORMATS]
-        if unknown:
-            raise ConfigError(
-                f"export.formats: unknown format {unknown[0]!r} (known: {', '.join(KNOWN_FORMATS)})"
-            )
-        if any(f in BLENDER_FORMATS for f in self.formats):
-            from textmesh4d.export.blender import find_blender
-
-            find_blender(self.blender or None)  # before any work: one line naming the ways
+        check_formats(self.formats, self.blender)
 
 
 @dataclass

@@ -546,6 +546,8 @@ class _Run:
         try:
             return self._execute(checkpoint)
         except StorageError as exc:  # the seam's line, and how to go on
+            with contextlib.suppress(TextMesh4DError):  # progress.json may not fit either
+                self.live.mark("failed")
             raise StorageError(
                 f"{exc}; once it can be written, continue with: "
                 f"textmesh4d generate --resume {self.run.path}"
