@@ -216,6 +216,51 @@ def test_two_clips_make_two_takes_and_two_caches(tmp_path, blender, written):
             assert worst <= bound, (source.name, name, worst / diagonal)
 
 
+def test_clips_of_write_all_give_one_fbx_with_a_take_each_and_a_cache_each(tmp_path, blender):
+    """write_all of two named clips (the twist, and the twist backwards as a loop) with a
+    rig: the morph GLB holds both, the FBX (the rig's armature) a take per clip, the
+    Alembic a file per clip (``animation_<clip>.abc``); Blender gives each clip's frames,
+    the loop's with frame 0 again at its end (the keyframe players loop on)."""
+    from textmesh4d.export import MeshSequence
+    from textmesh4d.export.clips import MeshClips
+
+    seq = twisting_cube(6)
+    back = MeshSequence(seq.mesh, seq.frames.flip(0), seq.fps, loop=True)
+    clips = MeshClips({"twist": seq, "back": back})
+    formats = ("glb", "glb-skinned", "fbx", "abc")
+    paths = write_all(clips, tmp_path, formats=formats, rig=RigConfig(bones=4, threads=1))
+    caches = {c: tmp_path / f"animation_{c}.abc" for c in ("twist", "back")}
+    assert paths["fbx"] == tmp_path / "animation.fbx" and paths["fbx"].is_file()
+    assert {k: paths[f"abc:{k}"] for k in caches} == caches
+    assert all(p.is_file() for p in caches.values())
+    assert not (tmp_path / "animation.abc").exists()
+    assert glb_animations(paths["glb"]) == ["twist", "back"]
+    rig = json.loads((tmp_path / "animation_rig.json").read_text())
+    sources = [paths["fbx"], *caches.values()]
+    jobs = [
+        {"op": "sample", "src": str(p), "fps": seq.fps, "out": str(tmp_path / f"{i}.npz")}
+        for i, p in enumerate(sources)
+    ]
+    reports = run_jobs(jobs, blender)
+    ref = seq.world_frames().numpy()
+    backwards = back.world_frames().numpy()
+    expected = {"twist": ref, "back": np.concatenate([backwards, backwards[:1]])}
+    diagonal = rig["error"]["diagonal"]
+    fbx_names = sorted(c["name"] for c in reports[0]["clips"])
+    assert fbx_names == ["back", "twist"]
+    for source, job, report in zip(sources, jobs, reports):
+        arrays = np.load(job["out"])
+        skin = source.suffix == ".fbx"
+        bound = (rig["error"]["max"] + SKIN_MARGIN if skin else MORPH_TOLERANCE) * diagonal
+        names = [c["name"] for c in report["clips"]]
+        if source.suffix == ".abc":
+            names = [source.stem.removeprefix("animation_")]
+        for name, clip in zip(names, report["clips"]):
+            assert clip["frames"] == expected[name].shape[0], (source.name, name)
+            _, worst = match(arrays[clip["key"]], expected[name])
+            assert worst <= bound, (source.name, name, worst / diagonal)
+
+
 def test_fps_sets_the_output_rate(tmp_path, blender, written):
     """`convert --fps` keeps the frames and changes their rate: Alembic at 24 fps of a 12 fps
     GLB samples at 24 fps into the same six frames."""
