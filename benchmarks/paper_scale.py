@@ -198,12 +198,14 @@ def _count_neus_samples(neus, shapes: dict) -> None:
 def _peak_and_device(device) -> dict:
     import torch
 
+    from textmesh4d.doctor import cpu_name
+
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated(device) / 2**20
         label = torch.cuda.get_device_name(device)
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
-        label = f"{_cpu_name()}, {torch.get_num_threads()} threads"
+        label = f"{cpu_name()}, {torch.get_num_threads()} threads"
     return {"peak_memory_mib": peak, "device": label}
 
 
@@ -284,16 +286,6 @@ def _dynamic_steps(stage):
         return out
 
     return call
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 # --------------------------------------------------------------------------- --flops

@@ -110,7 +110,8 @@ def _meminfo_bytes(field_name: str) -> int | None:
     return None
 
 
-def _cpu_name() -> str:
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what the platform module says."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -144,7 +145,7 @@ def detect_device(name: str = "auto") -> DeviceInfo:
     free = _meminfo_bytes("MemAvailable") or total
     tflops = (cores or 1) * CPU_CLOCK_HZ * CPU_FLOPS_PER_CYCLE / 1e12
     source = f"estimate: {cores} cores × {CPU_CLOCK_HZ / 1e9:.1f} GHz × {CPU_FLOPS_PER_CYCLE} FLOP"
-    return DeviceInfo(_cpu_name(), "cpu", total, free, tflops, source)
+    return DeviceInfo(cpu_name(), "cpu", total, free, tflops, source)
 
 
 # ----------------------------------------------------------------------- the report
