@@ -371,6 +371,25 @@ def test_a_blender_that_is_not_one_is_one_line(what, monkeypatch, tmp_path, caps
     assert line.startswith(f"error: {ENV} {path}:") and "blender install" in line
 
 
+@pytest.mark.parametrize("command", ["generate", "demo"])
+def test_blender_option_of_a_run_is_checked_before_any_work(command, tmp_path, capsys):
+    """`--blender PATH` on a run sets export.blender; one that is not a Blender stops the
+    run before its folder exists, and a working one is recorded in the resolved config."""
+    run = tmp_path / "run"
+    args = ["generate", "a flag", "--preset", "cpu-tiny"] if command == "generate" else ["demo"]
+    args += ["--out", str(run), "--set", "export.formats=glb,fbx"]
+    assert main([*args, "--blender", "/bin/true"]) == 2
+    line = one_error_line(capsys)
+    assert line.startswith("error: --blender /bin/true: ") and "blender install" in line
+    assert not run.exists()
+    if command == "demo":  # the small one runs through
+        good = find_blender()
+        demo = [*args, "--blender", str(good.path), "--steps", "1", "--frames", "3", "--quiet"]
+        assert main(demo) == 0
+        assert json.loads((run / "config.json").read_text())["export"]["blender"] == str(good.path)
+        assert (run / "animation.fbx").is_file()
+
+
 def test_a_child_error_comes_back_as_one_line(tmp_path, blender, capsys):
     bad = tmp_path / "bad.glb"
     bad.write_text("not a glb")

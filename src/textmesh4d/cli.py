@@ -246,6 +246,7 @@ def demo(
     loop: LoopOption = False,
     seconds: SecondsOption = None,
     fps: FpsOption = None,
+    blender: BlenderOption = None,
 ) -> None:
     """Fit a built-in scene's motion (a waving flag by default) from its rendered views, on the CPU."""
     from textmesh4d.demo import DemoConfig, run_demo, viewing_hint
@@ -258,7 +259,12 @@ def demo(
         frames_given=frames is not None,
     )  # fmt: skip
     cfg = _dynamic_overrides(
-        DemoConfig(), steps, frames, resolution, seed, [f"scene={scene}", *clip, *(overrides or [])]
+        DemoConfig(),
+        steps,
+        frames,
+        resolution,
+        seed,
+        [f"scene={scene}", *clip, *_blender_set(blender), *(overrides or [])],
     )
     out = out or default_run_path("demo")
     job = run_demo(cfg, out, force=force, progress=not quiet)
@@ -295,6 +301,7 @@ def fit(
     loop: LoopOption = False,
     seconds: SecondsOption = None,
     fps: FpsOption = None,
+    blender: BlenderOption = None,
 ) -> None:
     """Fit the motion of MESH to reference videos with known cameras (REFERENCE_DIR)."""
     from textmesh4d.demo import FitConfig, run_fit, viewing_hint
@@ -304,7 +311,12 @@ def fit(
     _set_threads(threads)
     clip = clip_overrides("stage", "export", window=window, loop=loop, seconds=seconds, fps=fps)
     cfg = _dynamic_overrides(
-        FitConfig(), steps, None, resolution, seed, [*clip, *(overrides or [])]
+        FitConfig(),
+        steps,
+        None,
+        resolution,
+        seed,
+        [*clip, *_blender_set(blender), *(overrides or [])],
     )
     # the reference folder fixes L: --seconds must agree with it
     expected = None if seconds is None else frames_for_seconds(seconds, fps or DEFAULT_FPS)
@@ -529,6 +541,7 @@ def generate(
     loop: LoopOption = False,
     seconds: SecondsOption = None,
     fps: FpsOption = None,
+    blender: BlenderOption = None,
     clip: Annotated[list[str] | None, _CLIP] = None,
     clip_frames: Annotated[list[str] | None, _CLIP_FRAMES] = None,
     clip_seconds: Annotated[list[str] | None, _CLIP_SECONDS] = None,
@@ -539,7 +552,11 @@ def generate(
     With ``--clip NAME=PROMPT`` (repeatable) the prompt is the object's, and each clip is a
     dynamic stage of its own on the one mesh."""
     clips = _clips(clip, clip_frames, clip_seconds, clip_loop)
-    overrides = _pipeline_clip(window, loop, seconds, fps, frames, resume) + (overrides or [])
+    overrides = [
+        *_pipeline_clip(window, loop, seconds, fps, frames, resume),
+        *_blender_set(blender),
+        *(overrides or []),
+    ]
     _run_pipeline(
         prompt, from_mesh, out, preset, seed, frames, overrides or None, force, resume, quiet, clips
     )
@@ -563,6 +580,7 @@ def animate(
     loop: LoopOption = False,
     seconds: SecondsOption = None,
     fps: FpsOption = None,
+    blender: BlenderOption = None,
     clip: Annotated[list[str] | None, _CLIP] = None,
     clip_frames: Annotated[list[str] | None, _CLIP_FRAMES] = None,
     clip_seconds: Annotated[list[str] | None, _CLIP_SECONDS] = None,
@@ -578,10 +596,19 @@ def animate(
         from textmesh4d.errors import ConfigError
 
         raise ConfigError('usage: textmesh4d animate MESH "prompt" (or --resume RUN_DIR)')
-    overrides = _pipeline_clip(window, loop, seconds, fps, frames, resume) + (overrides or [])
+    overrides = [
+        *_pipeline_clip(window, loop, seconds, fps, frames, resume),
+        *_blender_set(blender),
+        *(overrides or []),
+    ]
     _run_pipeline(
         prompt, mesh, out, preset, seed, frames, overrides or None, force, resume, quiet, clips
     )
+
+
+def _blender_set(blender: Path | None) -> list[str]:
+    """``--blender PATH`` as the ``export.blender`` override (the fbx/abc exports' Blender)."""
+    return [] if blender is None else [f"export.blender={blender}"]
 
 
 def _pipeline_clip(window, loop, seconds, fps, frames, resume) -> list[str]:
