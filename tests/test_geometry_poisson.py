@@ -8,6 +8,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+import scipy.sparse
 import torch
 
 import textmesh4d
@@ -208,6 +209,43 @@ def test_backends_agree():
     a = PoissonSolver(v, f, backend="cholespy").solve(jac)
     b = PoissonSolver(v, f, backend="scipy").solve(jac)
     torch.testing.assert_close(a, b, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_nested_dissection_ordering_gives_the_same_solve_with_less_fill(monkeypatch, compiled):
+    """The SuperLU factor ordered by METIS's nested dissection (pymetis) and by SuperLU's
+    own minimum degree solve the same pinned system, forward and backward, on a two-part
+    mesh, with the compiled triangular solves and with SuperLU's; on a finer sphere the
+    dissection leaves fewer entries in L and U (146,562 against 179,960 at icosphere(4))."""
+    from textmesh4d.geometry.poisson import nested_dissection
+
+    if not compiled:
+        monkeypatch.setitem(sys.modules, "textmesh4d.geometry.poisson_kernels", None)
+    v, f = _two_spheres()
+    g = torch.Generator().manual_seed(5)
+    jac = torch.randn(3, len(f), 3, 3, dtype=torch.float64, generator=g)
+    grad = torch.randn(3, len(v), 3, dtype=torch.float64, generator=g)
+    results, fills = [], []
+    for metis in (True, False):
+        if not metis:  # makes `import pymetis` fail
+            monkeypatch.setitem(sys.modules, "pymetis", None)
+        solver = PoissonSolver(v, f, backend="scipy")
+        factor = solver._factor
+        assert (factor._order is not None) == metis
+        j = jac.clone().requires_grad_()
+        out = solver.solve(j)
+        out.backward(grad)
+        results.append((out.detach(), j.grad))
+        sphere = PoissonSolver(*prim.icosphere(4), backend="scipy")._factor._lu
+        fills.append(sphere.L.nnz + sphere.U.nnz)
+    (out_a, grad_a), (out_b, grad_b) = results
+    torch.testing.assert_close(out_a, out_b, rtol=0, atol=1e-10)
+    torch.testing.assert_close(grad_a, grad_b, rtol=0, atol=1e-10)
+    assert fills[0] < 0.9 * fills[1], fills
+    monkeypatch.undo()
+    laplacian = op.cotangent_laplacian(v.double(), f).to_dense().numpy()
+    order = nested_dissection(scipy.sparse.csr_matrix(laplacian))
+    assert order is not None and sorted(order.tolist()) == list(range(len(v)))
 
 
 def test_auto_falls_back_to_scipy_without_cholespy(monkeypatch):

@@ -30,7 +30,8 @@ Conventions
   the rest mesh's device; :meth:`~PoissonSolver.solve` returns the Jacobians' dtype.
 
 Backends: ``cholespy`` (sparse Cholesky, CPU and CUDA tensors) and ``scipy`` (SuperLU in
-symmetric mode, on the CPU; CUDA inputs are copied to the CPU and back). ``auto`` is
+symmetric mode on the system ordered by METIS's nested dissection, on the CPU; CUDA
+inputs are copied to the CPU and back). ``auto`` is
 ``scipy`` on the CPU when the compiled kernels import — SuperLU's factor, its triangles
 solved by a compiled kernel for all columns at once, faster than cholespy's CPU solve —
 and otherwise cholespy when it is installed, falling back to scipy, with a warning, if it
@@ -104,8 +105,40 @@ class _CholespyFactor:
         return x
 
 
+def _composed(order: np.ndarray, perm: np.ndarray) -> np.ndarray:
+    """SuperLU's permutation ``perm`` of B = Q A Qᵀ ((Q b)[i] = b[order[i]]) as A's: t with
+    t[order] = perm (the row form ``work[perm_r[i]] = b[i]`` and the column form
+    ``x[i] = y[perm_c[i]]`` of :func:`~.poisson_kernels.lu_solve` both compose so)."""
+    composed = np.empty_like(perm)
+    composed[order] = perm
+    return composed
+
+
+def nested_dissection(matrix: scipy.sparse.spmatrix) -> np.ndarray | None:
+    """METIS's nested-dissection ordering (pymetis) of a symmetric matrix's graph: ``order``
+    (n,) with ``matrix[order][:, order]`` the matrix to factor; None without pymetis.
+
+    On mesh Laplacians it leaves less fill than SuperLU's minimum degree on AᵀA+A (the
+    Stanford bunny subdivided twice, 29k vertices: 1.80 M entries in L and U against
+    2.39 M), so both the factorization and every solve read less."""
+    try:
+        import pymetis
+    except ImportError:
+        return None
+    graph = scipy.sparse.csr_matrix(matrix, copy=True)
+    graph.setdiag(0)
+    graph.eliminate_zeros()
+    if graph.nnz == 0:
+        return None
+    adjacency = pymetis.CSRAdjacency(graph.indptr, graph.indices)
+    order, _ = pymetis.nested_dissection(adjacency)
+    return np.asarray(order, dtype=np.int64)
+
+
 class _ScipyFactor:
-    """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots, AᵀA+A ordering).
+    """SuperLU factor of an SPD matrix (symmetric mode: diagonal pivots), ordered by nested
+    dissection (:func:`nested_dissection`) when pymetis imports, else by SuperLU's minimum
+    degree on AᵀA+A.
 
     With ``kernels`` (the compiled CPU kernels) the solves run in
     :func:`~textmesh4d.geometry.poisson_kernels.lu_solve` on the factor's triangles, all
@@ -115,9 +148,12 @@ class _ScipyFactor:
         matrix = scipy.sparse.csc_matrix(
             (values.cpu().numpy(), (rows.cpu().numpy(), cols.cpu().numpy())), shape=(n, n)
         )
+        self._order = nested_dissection(matrix)
+        if self._order is not None:  # B = Q A Qᵀ with (Q b)[i] = b[order[i]]
+            matrix = scipy.sparse.csc_matrix(matrix[self._order][:, self._order])
         self._lu = scipy.sparse.linalg.splu(
             matrix,
-            permc_spec="MMD_AT_PLUS_A",
+            permc_spec="MMD_AT_PLUS_A" if self._order is None else "NATURAL",
             diag_pivot_thresh=0.0,
             options={"SymmetricMode": True},
         )
@@ -126,20 +162,30 @@ class _ScipyFactor:
             lower = scipy.sparse.tril(self._lu.L, -1, format="csr")
             upper = self._lu.U.tocsr()
             strict = scipy.sparse.triu(upper, 1, format="csr")
+            perm_r = self._lu.perm_r.astype(np.int64)
+            perm_c = self._lu.perm_c.astype(np.int64)
+            if self._order is not None:  # A⁻¹ = Qᵀ B⁻¹ Q: fold Q into SuperLU's permutations
+                perm_r, perm_c = _composed(self._order, perm_r), _composed(self._order, perm_c)
             self._triangles = (
                 lower.indptr.astype(np.int64), lower.indices.astype(np.int64), lower.data,
                 strict.indptr.astype(np.int64), strict.indices.astype(np.int64), strict.data,
-                1.0 / upper.diagonal(),
-                self._lu.perm_r.astype(np.int64), self._lu.perm_c.astype(np.int64),
+                1.0 / upper.diagonal(), perm_r, perm_c,
             )  # fmt: skip
             self._work: np.ndarray | None = None
+
+    def _superlu_solve(self, b: np.ndarray) -> np.ndarray:
+        if self._order is None:
+            return self._lu.solve(b)
+        x = np.empty_like(b)
+        x[self._order] = self._lu.solve(np.ascontiguousarray(b[self._order]))
+        return x
 
     def solve(self, b: Tensor) -> Tensor:
         """x (n,K) with A x = b for b (n,K) float64 on any device."""
         b_np = np.ascontiguousarray(b.cpu().numpy())
         x = np.empty_like(b_np)
         if self._kernels is None:
-            x[...] = self._lu.solve(b_np)
+            x[...] = self._superlu_solve(b_np)
         else:  # its own scratch: this path runs outside the solver's lock
             self._kernels.lu_solve(*self._triangles, b_np, np.empty_like(b_np), x)
         return torch.from_numpy(x).to(b.device)
@@ -148,7 +194,7 @@ class _ScipyFactor:
         """A⁻¹ b for C-contiguous float64 NumPy arrays b, x (n,K), written to and returned as x
         (under the solver's lock: the scratch is shared)."""
         if self._kernels is None:
-            x[...] = self._lu.solve(b)
+            x[...] = self._superlu_solve(b)
             return x
         if self._work is None or self._work.shape != b.shape:
             self._work = np.empty_like(b)
