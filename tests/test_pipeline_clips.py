@@ -20,6 +20,7 @@ from textmesh4d.dynamic.scenes import load_scene
 from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
 from textmesh4d.errors import ConfigError
 from textmesh4d.export import MeshSequence, read_usd, write_all
+from textmesh4d.export.blender import find_blender, run_jobs
 from textmesh4d.export.clips import MeshClips
 from textmesh4d.export.gltf import read_glb_clips
 from textmesh4d.export.rig import RigConfig
@@ -37,7 +38,7 @@ CLIPS = ["--clip", "hop=a box hopping", "--clip", "spin=a box spinning"]
 CLIPS += ["--clip-frames", "spin=3", "--clip-loop", "spin"]
 
 
-def test_two_clips_of_the_demo_flag_make_one_glb_and_one_rig(tmp_path):
+def test_two_clips_of_the_demo_flag_make_one_glb_one_rig_and_one_fbx(tmp_path):
     scene = load_scene("flag", 4)
     mesh = scene.mesh
     cameras = scene.cameras(48)
@@ -52,9 +53,8 @@ def test_two_clips_of_the_demo_flag_make_one_glb_and_one_rig(tmp_path):
         frames = DynamicStage(mesh, guidance, stage).run(progress=False).frames.detach()
         clips[name] = MeshSequence(mesh, frames.float(), fps=12.0, loop=name == "bend")
     clips = MeshClips(clips)
-    paths = write_all(
-        clips, tmp_path, formats=["glb", "glb-skinned"], rig=RigConfig(bones=4, iterations=8)
-    )
+    formats = ["glb", "glb-skinned", "fbx"]
+    paths = write_all(clips, tmp_path, formats=formats, rig=RigConfig(bones=4, iterations=8))
     reports = khronos_validate([paths["glb"], paths["glb-skinned"]])
     for report in reports:
         assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
@@ -69,6 +69,11 @@ def test_two_clips_of_the_demo_flag_make_one_glb_and_one_rig(tmp_path):
     assert max(c["max"] for c in summary["clips"].values()) == pytest.approx(
         summary["error"]["max"]
     )
+    # one FBX (the rig's armature) with a take per clip, as Blender reads it back
+    job = {"op": "sample", "src": str(paths["fbx"]), "fps": 12.0, "out": str(tmp_path / "f.npz")}
+    (report,) = run_jobs([job], find_blender())
+    takes = {c["name"]: c["frames"] for c in report["clips"]}
+    assert takes == {"wave": 4, "bend": 5}  # the loop ends on frame 0 again
 
 
 def test_clip_settings_override_the_dynamic_config():
