@@ -13,6 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from textmesh4d.config import param, validate
+from textmesh4d.dynamic.options import DEFAULT_FPS, frames_for_seconds
 from textmesh4d.errors import ConfigError, ExportError
 from textmesh4d.export.clips import check_clip_names
 
@@ -55,7 +56,7 @@ def check_clips(clips: list[ClipConfig], dynamic=None, fps: float | None = None)
         raise ConfigError(str(exc)) from None
     if dynamic is not None:
         for clip in clips:
-            clip_dynamic_config(dynamic, clip, fps or 24.0)
+            clip_dynamic_config(dynamic, clip, fps or DEFAULT_FPS)
 
 
 def clip_dynamic_config(dynamic, clip: ClipConfig, fps: float):
@@ -65,10 +66,10 @@ def clip_dynamic_config(dynamic, clip: ClipConfig, fps: float):
     if clip.num_frames is not None:
         changes["num_frames"] = clip.num_frames
     elif clip.seconds is not None:
-        frames = round(clip.seconds * fps)
-        if frames < 1:
-            raise ConfigError(f"clip {clip.name!r}: {clip.seconds} s at {fps} fps is no frame")
-        changes["num_frames"] = frames
+        try:
+            changes["num_frames"] = frames_for_seconds(clip.seconds, fps)
+        except ConfigError as exc:
+            raise ConfigError(f"clip {clip.name!r}: {exc}") from None
     if clip.loop is not None:
         changes["loop"] = clip.loop
     out = dataclasses.replace(dynamic, **changes)
