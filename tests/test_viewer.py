@@ -280,19 +280,24 @@ def test_a_built_wheel_carries_a_working_viewer(tmp_path):
     assert problems == []
 
 
+def wave_and_bend(frames: int):
+    """Two clips of the flag: its wave of ``frames`` frames, and a 4-frame looping bend."""
+    from textmesh4d.export.clips import MeshClips
+
+    wave = waving_flag(frames)
+    v = wave.mesh.vertices
+    bend = torch.stack(
+        [torch.stack([v[:, 0], v[:, 1], 0.3 * k * v[:, 0] ** 2], 1) for k in (0, 1, 2, 1)]
+    )
+    return MeshClips({"wave": wave, "bend": MeshSequence(wave.mesh, bend, 12.0, loop=True)})
+
+
 @pytest.mark.browser
 @pytest.mark.skipif(
     not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
 )
 def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
-    from textmesh4d.export.clips import MeshClips
-
-    wave = waving_flag(8)
-    v = wave.mesh.vertices
-    bend = torch.stack(
-        [torch.stack([v[:, 0], v[:, 1], 0.3 * k * v[:, 0] ** 2], 1) for k in (0, 1, 2, 1)]
-    )
-    clips = MeshClips({"wave": wave, "bend": MeshSequence(wave.mesh, bend, 12.0, loop=True)})
+    clips = wave_and_bend(8)
     glb = write_glb(clips, tmp_path / "flag.glb")
     problems: list[str] = []
     with serve(glb) as server, viewer_page(server.url, problems) as page:
@@ -333,16 +338,10 @@ def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
     not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
 )
 def test_page_skins_each_clip_of_a_rig_to_its_frames(tmp_path):
-    from textmesh4d.export.clips import MeshClips
     from textmesh4d.export.gltf_skin import write_skinned_glb
     from textmesh4d.export.rig import RigConfig, rig_clips
 
-    wave = waving_flag(6)
-    v = wave.mesh.vertices
-    bend = torch.stack(
-        [torch.stack([v[:, 0], v[:, 1], 0.3 * k * v[:, 0] ** 2], 1) for k in (0, 1, 2, 1)]
-    )
-    clips = MeshClips({"wave": wave, "bend": MeshSequence(wave.mesh, bend, 12.0, loop=True)})
+    clips = wave_and_bend(6)
     rig = rig_clips(clips, RigConfig(bones=4, iterations=10, threads=1))
     glb = write_skinned_glb(clips, rig, tmp_path / "flag_skinned.glb")
     problems: list[str] = []
