@@ -390,6 +390,27 @@ def test_blender_option_of_a_run_is_checked_before_any_work(command, tmp_path, c
         assert (run / "animation.fbx").is_file()
 
 
+def test_a_folder_that_refuses_writes_is_the_storage_line(tmp_path, blender, monkeypatch):
+    """fbx/abc into a folder that refuses the temporary folder (injected at the seam:
+    tests run as root, where permissions do not stop writes): StorageError, one line."""
+    import errno
+    import tempfile
+
+    from textmesh4d.errors import StorageError
+
+    glb = write_all(twisting_cube(3), tmp_path, formats=("glb",))["glb"]
+
+    def refused(*args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkdtemp", refused)
+    out = tmp_path / "out" / "a.fbx"
+    with pytest.raises(StorageError) as info:
+        blender_exports([(glb, out)], blender=blender)
+    assert str(info.value) == f"cannot write {out}: permission denied"
+    assert not out.exists()
+
+
 def test_a_child_error_comes_back_as_one_line(tmp_path, blender, capsys):
     bad = tmp_path / "bad.glb"
     bad.write_text("not a glb")

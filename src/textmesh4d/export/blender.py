@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from textmesh4d.errors import BlenderError, BlenderNotFoundError, ExportError
-from textmesh4d.fileio import check_writable
+from textmesh4d.fileio import check_writable, storage_errors
 
 ENV = "TEXTMESH4D_BLENDER"
 """The environment variable naming a Blender executable or a Python that imports bpy."""
@@ -203,10 +203,11 @@ def blender_exports(
     try:
         jobs = []
         for (glb, _), out in zip(pairs, outs):
-            out.parent.mkdir(parents=True, exist_ok=True)
-            temps.append(
-                Path(tempfile.mkdtemp(prefix=f".{out.stem}.", suffix=".tmp", dir=out.parent))
-            )
+            with storage_errors(out):  # the write seam's one line for a full or read-only folder
+                out.parent.mkdir(parents=True, exist_ok=True)
+                temps.append(
+                    Path(tempfile.mkdtemp(prefix=f".{out.stem}.", suffix=".tmp", dir=out.parent))
+                )
             fmt = out.suffix.lower().lstrip(".")
             src = str(Path(glb).resolve())
             jobs.append(
@@ -226,7 +227,8 @@ def blender_exports(
         for _, final in (m for group in moves for m in group):
             check_writable(final, force)  # a clip's file beside out: nothing is replaced yet
         for src, final in (m for group in moves for m in group):
-            os.replace(src, final)
+            with storage_errors(final):
+                os.replace(src, final)
         return [[final for _, final in group] for group in moves]
     finally:
         for tmp in temps:
