@@ -3,7 +3,7 @@
 Ray gives each task the GPUs it reserved (``num_gpus``) through ``CUDA_VISIBLE_DEVICES``; a
 fraction below 1 lets that many jobs share one device (0.5: two per GPU). Ray does not look at
 memory, so a fraction is allowed only for a preset whose measured peak GPU memory is in
-:data:`MEASURED_PEAKS`; the task checks it against its card (:func:`check_share`) before it
+:func:`measured_peak`; the task checks it against its card (:func:`check_share`) before it
 runs, and fails with one line when the card is too small.
 """
 
@@ -28,12 +28,30 @@ class MeasuredPeak:
     """Where and how it was measured."""
 
 
-MEASURED_PEAKS: dict[str, MeasuredPeak] = {
-    "cpu-tiny": MeasuredPeak(0.0, "the preset runs on the CPU (device=cpu): no GPU memory"),
-}
-"""Presets that may share a GPU (``--gpus-per-job`` below 1). ``paper``, ``paper-lowvram`` and
-``paper-rehearsal`` are not listed: their peak on a GPU has not been measured (the CPU
-rehearsal's 15.8 GiB resident peak in fp32, docs/performance.md, is not a GPU figure)."""
+def measured_peak(preset: str) -> MeasuredPeak | None:
+    """The peak GPU memory one job of ``preset`` needs, where it is known: none for a preset
+    that runs on the CPU, else the largest *measured* CUDA phase peak of
+    :data:`textmesh4d.doctor.PEAK_MEMORY` (the project's one table of peaks); None when no GPU
+    figure is measured (``paper``, ``paper-lowvram`` and ``paper-rehearsal`` today: their
+    CUDA rows are estimates, and the CPU rehearsal's resident peak is not a GPU figure)."""
+    from textmesh4d.doctor import peak_memory
+    from textmesh4d.pipeline.config import PIPELINE_PRESETS
+
+    if preset in PIPELINE_PRESETS and PIPELINE_PRESETS[preset]().device == "cpu":
+        return MeasuredPeak(0.0, f"preset {preset} runs on the CPU (device=cpu): no GPU memory")
+    rows = [row for row in peak_memory(preset, "cuda") if row.measured]
+    if not rows:
+        return None
+    top = max(rows, key=lambda row: row.gib)
+    return MeasuredPeak(top.gib, top.source)
+
+
+def measured_presets() -> list[str]:
+    """The presets that may share a GPU (``--gpus-per-job`` below 1): those with a
+    :func:`measured_peak`."""
+    from textmesh4d.pipeline.config import PIPELINE_PRESETS
+
+    return [name for name in PIPELINE_PRESETS if measured_peak(name) is not None]
 
 
 class GpuShareError(TextMesh4DError):
@@ -44,8 +62,8 @@ def check_gpus(gpus: float, preset: str) -> None:
     """GpuShareError in one line for a GPU count Ray cannot reserve, or a share not measured."""
     if gpus > 1 and gpus != int(gpus):
         raise GpuShareError(f"--gpus-per-job {gpus:g}: give a whole number above 1")
-    if 0 < gpus < 1 and preset not in MEASURED_PEAKS:
-        known = ", ".join(MEASURED_PEAKS)
+    if 0 < gpus < 1 and measured_peak(preset) is None:
+        known = ", ".join(measured_presets())
         raise GpuShareError(
             f"--gpus-per-job {gpus:g} shares a GPU, but preset {preset} has no measured peak GPU "
             f"memory to check that {round(1 / gpus)} jobs fit one (measured: {known}); use "
@@ -55,10 +73,8 @@ def check_gpus(gpus: float, preset: str) -> None:
 
 def check_share(gpus: float, preset: str, total_bytes: int) -> None:
     """GpuShareError when ``gpus`` of a card of ``total_bytes`` cannot hold one job's peak."""
-    if not 0 < gpus < 1 or preset not in MEASURED_PEAKS:
-        return
-    peak = MEASURED_PEAKS[preset]
-    if peak.gib == 0.0:
+    peak = measured_peak(preset) if 0 < gpus < 1 else None
+    if peak is None or peak.gib == 0.0:
         return
     need = peak.gib + CUDA_CONTEXT_GIB
     have = gpus * total_bytes / 2**30
