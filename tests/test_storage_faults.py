@@ -157,6 +157,39 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_last_one_and_resume_finishes(
     same_result(reference, out)
 
 
+def test_ctrl_c_inside_a_compiled_kernel_is_the_same_interrupt(
+    reference, tmp_path, monkeypatch, capsys
+):
+    """Ctrl-C that lands inside a numba kernel reaches Python as CPython's SystemError
+    ("returned a result with an exception set") caused by the KeyboardInterrupt: the run
+    says where it stopped and exits 130 as for any Ctrl-C, and resume finishes."""
+    from textmesh4d.dynamic.stage import DynamicStage
+    from textmesh4d.errors import is_interrupt
+
+    step = DynamicStage.step
+
+    def interrupted_at_3(self, i):
+        if i == 3:
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as exc:
+                raise SystemError("CPUDispatcher returned a result with an exception set") from exc
+        return step(self, i)
+
+    monkeypatch.setattr(DynamicStage, "step", interrupted_at_3)
+    out = tmp_path / "run"
+    assert main(generate_args(out)) == 130
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("error: interrupted at dynamic step ") and line.endswith(
+        f"continue from its last checkpoint with: textmesh4d generate --resume {out}"
+    )
+    assert read_progress(out)["state"] == "interrupted"
+    monkeypatch.undo()
+    assert main(["generate", "--resume", str(out), "--quiet"]) == 0
+    same_result(reference, out)
+    assert not is_interrupt(SystemError("a bug"))  # other SystemErrors keep their traceback
+
+
 def test_ctrl_c_says_where_it_stopped_and_resume_finishes(reference, tmp_path):
     out = tmp_path / "run"
     proc = child(generate_args(out))

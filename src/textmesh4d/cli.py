@@ -14,7 +14,7 @@ from typing import Annotated, Optional  # noqa: F401  (typer reads these annotat
 
 import typer
 
-from textmesh4d.errors import StorageError, TextMesh4DError
+from textmesh4d.errors import StorageError, TextMesh4DError, is_interrupt
 
 app = typer.Typer(
     name="textmesh4d",
@@ -651,7 +651,9 @@ def main(argv: list[str] | None = None) -> int:
             message += "; fix that and run the command again"
         print(message, file=sys.stderr)
         return exc.exit_code
-    except (typer.Abort, KeyboardInterrupt):
+    except (typer.Abort, KeyboardInterrupt, SystemError) as exc:
+        if isinstance(exc, SystemError) and not is_interrupt(exc):  # not Ctrl-C in a kernel
+            raise
         print("interrupted", file=sys.stderr)
         return 130
     except typer.Exit as exc:

@@ -69,3 +69,17 @@ class BlenderNotFoundError(ExportError):
 
 class BlenderError(ExportError):
     """Blender (the child process writing or reading FBX, Alembic...) reported a failure."""
+
+
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is Ctrl-C: a KeyboardInterrupt, or the SystemError CPython raises when
+    the interrupt lands inside a compiled call (a numba kernel "returned a result with an
+    exception set"), which carries the KeyboardInterrupt as its cause."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        if not isinstance(exc, SystemError):
+            return False
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False

@@ -25,7 +25,13 @@ from tqdm.auto import tqdm
 
 from textmesh4d.config import load_config, to_dict, validate
 from textmesh4d.dynamic.stage import DynamicStage, DynamicStageConfig
-from textmesh4d.errors import ConfigError, RunInterrupted, StorageError, TextMesh4DError
+from textmesh4d.errors import (
+    ConfigError,
+    RunInterrupted,
+    StorageError,
+    TextMesh4DError,
+    is_interrupt,
+)
 from textmesh4d.fileio import write_with
 from textmesh4d.geometry.mesh import Mesh
 from textmesh4d.guidance.base import Guidance
@@ -552,7 +558,9 @@ class _Run:
                 f"{exc}; once it can be written, continue with: "
                 f"textmesh4d generate --resume {self.run.path}"
             ) from None
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, SystemError) as exc:
+            if not is_interrupt(exc):
+                raise
             raise self.interrupted() from None
         finally:
             torch.set_num_threads(self.threads_at_start)
