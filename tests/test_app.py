@@ -444,7 +444,11 @@ def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
             row = page.locator(f"#runs tr[data-run='{run.name}']")
             row.wait_for(timeout=30_000)
             assert PROMPT in row.inner_text() and row.locator(".status").inner_text() == "done"
-            assert row.locator("img").evaluate("img => img.naturalWidth") > 0  # the sheet
+            # the sheet: a row can be listed before its thumbnail has loaded, so wait for the
+            # load to finish (a missing file also finishes, with width 0) before measuring it
+            sheet = row.locator("img").element_handle()
+            page.wait_for_function("img => img.complete", arg=sheet, timeout=30_000)
+            assert sheet.evaluate("img => img.naturalWidth") > 0
             page.locator("#run-choice input").fill(run.name)
             page.keyboard.press("Enter")
             page.click("#open-run")
