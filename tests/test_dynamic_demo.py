@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from textmesh4d.cli import main
 from textmesh4d.config import load_config
 from textmesh4d.demo import DemoConfig, _normalized_cameras
 from textmesh4d.dynamic.scenes import load_scene
+from textmesh4d.dynamic.stage import DynamicStage
 from textmesh4d.export import read_sequence
 from textmesh4d.geometry.mesh import Normalization, load_mesh
 from textmesh4d.guidance.reference import ReferenceGuidance
@@ -101,3 +103,36 @@ def test_normalized_cameras_see_normalized_points_at_the_same_pixels():
     uv_n, depth_n = _normalized_cameras(cams, norm).project(norm.apply(points))
     torch.testing.assert_close(uv_n, uv, atol=1e-3, rtol=0)
     torch.testing.assert_close(depth_n, depth * 0.2, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_ctrl_c_in_a_demo_says_how_to_start_over_and_that_command_works(
+    compiled, tmp_path, capsys, monkeypatch
+):
+    out = tmp_path / "demo"
+    calls = []
+    original = DynamicStage.step
+
+    def ctrl_c_at_step_2(self, i):
+        calls.append(i)
+        if i == 2 and len(calls) == 3:  # the first run only
+            if not compiled:
+                raise KeyboardInterrupt
+            # CPython's form when the interrupt lands inside a compiled kernel
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as cause:
+                raise SystemError(
+                    "<numba kernel> returned a result with an exception set"
+                ) from cause
+        return original(self, i)
+
+    monkeypatch.setattr(DynamicStage, "step", ctrl_c_at_step_2)
+    args = ["demo", "--out", str(out), "--scene", "tube", "--steps", "4", *SMALL]
+    assert main(args) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    said = f"run the same command with --out {out} --force to start it over"
+    assert err == [f"error: demo interrupted; it keeps no checkpoints: {said}"]
+    assert "interrupted" in (out / "run.log").read_text()
+    assert main([*args, "--force"]) == 0  # what the line says to do
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 4

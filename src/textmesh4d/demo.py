@@ -25,6 +25,7 @@ and regularizer weights mean the same for any units; exports return to the user'
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -38,7 +39,7 @@ import torch
 from textmesh4d.config import param, to_dict
 from textmesh4d.dynamic.scenes import SceneName, load_scene
 from textmesh4d.dynamic.stage import DynamicResult, DynamicStage, DynamicStageConfig
-from textmesh4d.errors import ReferenceDataError
+from textmesh4d.errors import ReferenceDataError, RunInterrupted, is_interrupt
 from textmesh4d.geometry.mesh import Mesh, Normalization, load_mesh, save_obj
 from textmesh4d.geometry.metrics import MetricsConfig, loop_closure, sequence_metrics
 from textmesh4d.guidance.reference import ReferenceGuidance, ReferenceGuidanceConfig
@@ -132,7 +133,7 @@ def run_demo(
     start = time.perf_counter()
     run = RunDirectory(out, force=force)
     run.save_config(config)
-    with run.logging():
+    with run.logging(), _interrupt_starts_over(run, "demo"):
         cfg = config.stage
         scene = load_scene(config.scene, cfg.num_frames)
         mesh = scene.mesh
@@ -220,7 +221,7 @@ def run_fit(
     stage_cfg.check()  # the window and loop against the folder's frame count, before any work
     run = RunDirectory(out, force=force)
     run.save_config(dataclasses.replace(config, stage=stage_cfg))
-    with run.logging():
+    with run.logging(), _interrupt_starts_over(run, "fit"):
         log.info(
             "fit %s to %s: %d views × %d frames",
             mesh_path,
@@ -243,6 +244,22 @@ def run_fit(
         }
         run.write_metrics(metrics)
     return JobResult(run, metrics, outputs, result)
+
+
+@contextlib.contextmanager
+def _interrupt_starts_over(run: RunDirectory, command: str):
+    """Ctrl-C (also inside a compiled kernel) as the RunInterrupted line that says how to go on:
+    these jobs keep no checkpoints, so the same command starts the folder over."""
+    try:
+        yield
+    except (KeyboardInterrupt, SystemError) as exc:
+        if not is_interrupt(exc):
+            raise
+        log.info("interrupted")
+        raise RunInterrupted(
+            f"{command} interrupted; it keeps no checkpoints: run the same command with "
+            f"--out {run.path} --force to start it over"
+        ) from None
 
 
 def viewing_hint(job: JobResult) -> str:
