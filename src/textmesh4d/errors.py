@@ -63,6 +63,13 @@ class RunInterrupted(TextMesh4DError):
     exit_code: int = 130
 
 
+class RunInUseError(TextMesh4DError):
+    """Another live process is writing the run directory (a second ``--resume`` of the same
+    run, or a batch task of a killed driver that its cluster has not stopped yet)."""
+
+    exit_code: int = 75  # EX_TEMPFAIL of sysexits.h: the same command later succeeds
+
+
 class BlenderNotFoundError(ExportError):
     """The FBX and Alembic exports need Blender, and none was found or the one given is not one."""
 

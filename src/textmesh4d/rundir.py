@@ -15,11 +15,19 @@ Example::
 Opening a folder that exists and is not empty is refused unless ``force`` is given; with
 ``force`` the files a job writes are replaced one by one (each write is atomic) and files
 it does not write are left alone.
+
+A pipeline run holds :meth:`RunDirectory.claim` while it writes: an exclusive ``flock`` on
+the folder itself, which the kernel drops when the process ends, however it ends (SIGKILL
+included). A second process that claims the same folder waits up to its ``wait_seconds``
+and then gets :class:`~textmesh4d.errors.RunInUseError`. Where the file system refuses
+``flock`` on a folder (some network mounts) the claim holds nothing and says so in the log.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import json
 import logging
 import os
 import time
@@ -28,8 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from textmesh4d.config import save_config
-from textmesh4d.errors import OutputExistsError
+from textmesh4d.errors import OutputExistsError, RunInUseError
 from textmesh4d.fileio import storage_errors, write_json
+from textmesh4d.progress import PROGRESS_NAME
 
 CONFIG_NAME = "config.json"
 """File name of the resolved config inside a run directory."""
@@ -39,6 +48,14 @@ LOG_NAME = "run.log"
 """File name of the log inside a run directory."""
 
 _LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+_CLAIM_POLL_SECONDS = 0.2
+
+log = logging.getLogger(__name__)
+
+try:  # POSIX; elsewhere a claim holds nothing
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None
 
 
 def default_run_path(stem: str) -> Path:
@@ -117,6 +134,44 @@ class RunDirectory:
         handler.setLevel(level)
         handler.setFormatter(logging.Formatter(_LOG_FORMAT))
         return handler
+
+    @contextlib.contextmanager
+    def claim(self, wait_seconds: float = 0.0) -> Iterator[None]:
+        """Hold the folder for this process within the block (see the module's docstring).
+
+        ``wait_seconds``: how long to wait for another holder to end before
+        :class:`~textmesh4d.errors.RunInUseError`.
+        """
+        if fcntl is None:
+            yield
+            return
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            deadline = time.monotonic() + wait_seconds
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except OSError as exc:
+                    if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                        log.warning("%s: cannot hold the folder (%s); not claimed", self.path, exc)
+                        break
+                    if time.monotonic() >= deadline:
+                        raise RunInUseError(
+                            f"{self.path} is being written by another process{self._holder()}; "
+                            "wait for it to end (or stop it) and run the command again"
+                        ) from None
+                    time.sleep(_CLAIM_POLL_SECONDS)
+            yield
+        finally:
+            os.close(fd)  # drops the lock
+
+    def _holder(self) -> str:
+        """`` (pid N)`` from progress.json when the file names one, else nothing."""
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            pid = json.loads((self.path / PROGRESS_NAME).read_text())["pid"]
+            return f" (pid {int(pid)})"
+        return ""
 
     @contextlib.contextmanager
     def logging(

@@ -46,6 +46,7 @@ from textmesh4d.batch.manifest import (
 from textmesh4d.batch.storage import BatchView, local_path, open_store
 from textmesh4d.config import param, to_dict, validate
 from textmesh4d.errors import OutputExistsError, TextMesh4DError
+from textmesh4d.rundir import RunDirectory
 
 log = logging.getLogger(__name__)
 
@@ -90,14 +91,20 @@ class BatchConfig:
     output folder that is not a batch directory."""
     poll_seconds: float = param(0.5, gt=0)
     """Seconds between looks at the running jobs' run directories."""
+    claim_wait_seconds: float = param(120.0, ge=0)
+    """Seconds a job waits for its run directory while another process still writes it (a task
+    of a killed driver that Ray has not stopped yet) before it fails with RunInUseError."""
 
 
 # --------------------------------------------------------------------------- the task
-def execute_job(config: dict[str, Any], run_dir: str, gpus: float = 0.0) -> dict[str, Any]:
+def execute_job(
+    config: dict[str, Any], run_dir: str, gpus: float = 0.0, wait_seconds: float = 0.0
+) -> dict[str, Any]:
     """Run one job in a Ray worker: resume a started run, start a new one, skip a finished one.
 
-    ``config`` is the job's resolved PipelineConfig as a dict, ``gpus`` the GPUs it reserved;
-    ``run_dir`` a local folder or the
+    ``config`` is the job's resolved PipelineConfig as a dict, ``gpus`` the GPUs it reserved,
+    ``wait_seconds`` how long it waits for a local run directory that another process holds
+    (:meth:`~textmesh4d.rundir.RunDirectory.claim`); ``run_dir`` a local folder or the
     URL of the run in an object store (the job then runs in a scratch folder on this node:
     :func:`~textmesh4d.batch.storage.scratch_run`). Returns status (done/failed), error (one
     line), attempt_seconds, peak_memory (the task's own measurement, which the manifest keeps
@@ -131,7 +138,7 @@ def execute_job(config: dict[str, Any], run_dir: str, gpus: float = 0.0) -> dict
         except TextMesh4DError as exc:  # a download or an upload failed
             result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}
     else:
-        result = _run_job(config, run_dir)
+        result = _run_job(config, run_dir, wait_seconds)
     return {**result, **record, "started_at": started_at, "ended_at": time.time()}
 
 
@@ -147,8 +154,11 @@ def _check_device(gpus: float, preset: str) -> None:
         check_share(gpus, preset, torch.cuda.get_device_properties(0).total_memory)
 
 
-def _run_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
-    """The pipeline on the local run directory ``run_dir``: status, error, time, peaks."""
+def _run_job(config: dict[str, Any], run_dir: str, wait_seconds: float = 0.0) -> dict[str, Any]:
+    """The pipeline on the local run directory ``run_dir``: status, error, time, peaks.
+
+    What the folder holds is read once no other process holds it (``wait_seconds``): a task
+    of a killed driver may still be writing it, and may even finish it meanwhile."""
     import torch
 
     from textmesh4d.config import from_dict
@@ -162,11 +172,20 @@ def _run_job(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
     start = time.perf_counter()
     status, error = "done", None
     try:
+        if Path(run_dir).is_dir():
+            with RunDirectory(run_dir, force=True).claim(wait_seconds):
+                pass
         state = run_state(run_dir)
         if state == "started":
-            resume(run_dir, progress=False)
+            resume(run_dir, progress=False, wait_seconds=wait_seconds)
         elif state == "new":
-            generate(from_dict(PipelineConfig, config), run_dir, force=True, progress=False)
+            generate(
+                from_dict(PipelineConfig, config),
+                run_dir,
+                force=True,
+                progress=False,
+                wait_seconds=wait_seconds,
+            )
     except TextMesh4DError as exc:
         status, error = "failed", one_line(str(exc))
     except Exception as exc:  # a bug or a library's failure: this job fails, the others go on
@@ -367,7 +386,10 @@ def _run_batch(jobs, view: BatchView, config: BatchConfig, progress, command):
             for i in todo:  # the task starts a run whose config.json is gone from its beginning
                 view.forget(entries[i].run_dir)
         seen = {i: _mtime(out / entries[i].run_dir) for i in todo}
-        refs = {task.remote(configs[i], view.target(entries[i].run_dir), gpus): i for i in todo}
+        wait = config.claim_wait_seconds
+        refs = {
+            task.remote(configs[i], view.target(entries[i].run_dir), gpus, wait): i for i in todo
+        }
         _drive(refs, entries, seen, view, config, progress, command)
     finally:
         if started:

@@ -652,9 +652,17 @@ def load_user_mesh(path: str | Path) -> Mesh:
 
 
 def generate(
-    config: PipelineConfig, out: str | Path, *, force: bool = False, progress: bool = True
+    config: PipelineConfig,
+    out: str | Path,
+    *,
+    force: bool = False,
+    progress: bool = True,
+    wait_seconds: float = 0.0,
 ) -> RunResult:
-    """Run ``config`` into the new run directory ``out`` (refused if it holds files, unless ``force``)."""
+    """Run ``config`` into the new run directory ``out`` (refused if it holds files, unless ``force``).
+
+    ``wait_seconds``: how long to wait for another process that holds ``out``
+    (:meth:`~textmesh4d.rundir.RunDirectory.claim`) before RunInUseError."""
     validate(config)
     if not force:
         check_writable_run(out)
@@ -664,8 +672,9 @@ def generate(
             config.from_mesh
         )  # a bad mesh file fails here, before the run directory exists
     run = RunDirectory(out, force=force)
-    run.save_config(config)
-    return _Run(config, run, progress=progress).execute(None)
+    with run.claim(wait_seconds):
+        run.save_config(config)
+        return _Run(config, run, progress=progress).execute(None)
 
 
 def check_writable_run(out: str | Path) -> None:
@@ -677,14 +686,17 @@ def check_writable_run(out: str | Path) -> None:
         raise OutputExistsError(f"{path} exists and is not empty; pass --force to reuse it")
 
 
-def resume(run_dir: str | Path, *, progress: bool = True) -> RunResult:
-    """Continue the run in ``run_dir`` from its last checkpoint, with the config it was started with."""
+def resume(run_dir: str | Path, *, progress: bool = True, wait_seconds: float = 0.0) -> RunResult:
+    """Continue the run in ``run_dir`` from its last checkpoint, with the config it was started with.
+
+    ``wait_seconds``: as for :func:`generate`; the checkpoint is read once the run is held."""
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     if not config_path.is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no config.json)")
-    config = load_config(PipelineConfig, config_path)
     run = RunDirectory(run_dir, force=True)
-    ckpt_path = run.path / CHECKPOINT_NAME
-    checkpoint = read_checkpoint(ckpt_path) if ckpt_path.is_file() else None
-    return _Run(config, run, progress=progress).execute(checkpoint)
+    with run.claim(wait_seconds):
+        config = load_config(PipelineConfig, config_path)
+        ckpt_path = run.path / CHECKPOINT_NAME
+        checkpoint = read_checkpoint(ckpt_path) if ckpt_path.is_file() else None
+        return _Run(config, run, progress=progress).execute(checkpoint)
