@@ -39,7 +39,7 @@ from textmesh4d.batch.jobs import (
 from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table, summarize_run
 from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
 from textmesh4d.cli import main
-from textmesh4d.errors import ConfigError, StorageError
+from textmesh4d.errors import ConfigError, RunInUseError, StorageError
 from textmesh4d.export import read_sequence
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -726,6 +726,29 @@ def test_an_unsupported_url_is_refused_before_any_work(uri, message, tmp_path, m
     assert main(["batch", str(prompts), "--out", uri, "--preset", "cpu-tiny"]) == 2
     assert message in _one_line_error(capsys)
     assert list(tmp_path.iterdir()) == [prompts]  # no folder named after the URL
+
+
+def test_a_scratch_run_waits_for_another_task_of_its_job_on_this_node(s3_server):
+    _need_s3(s3_server)
+    from textmesh4d.batch.storage import scratch_folder, scratch_run
+    from textmesh4d.rundir import hold
+
+    url = f"s3://{BUCKET}/held/job"
+    scratch = scratch_folder(url)
+    lock = scratch.with_name(scratch.name + ".lock")
+    with hold(lock, 0.0, str):  # a killed driver's task of the same job, still running here
+        (scratch / "held" / "job").mkdir(parents=True, exist_ok=True)
+        mine = scratch / "held" / "job" / "checkpoint.pt"
+        mine.write_bytes(b"its own")
+        start = time.monotonic()
+        with pytest.raises(RunInUseError, match=f"^{url} is being run by another task on this"):
+            with scratch_run(url, wait_seconds=0.5):
+                pass
+        assert time.monotonic() - start >= 0.5
+        assert mine.read_bytes() == b"its own"  # its scratch copy was not removed under it
+    with scratch_run(url, wait_seconds=0.0) as (local, _):
+        (local / "config.json").write_text("{}")
+    assert _get("held/job/config.json") == b"{}" and not scratch.exists()
 
 
 def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):

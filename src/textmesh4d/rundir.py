@@ -31,7 +31,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,35 @@ except ImportError:  # pragma: no cover - Windows
 def default_run_path(stem: str) -> Path:
     """``runs/<stem>-<date>-<time>``: where a job writes when no ``--out`` is given."""
     return Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+@contextlib.contextmanager
+def hold(path: Path, wait_seconds: float, busy: Callable[[], str]) -> Iterator[None]:
+    """An exclusive ``flock`` on ``path`` (a folder, or a lock file created when missing) for
+    the block; the kernel drops it when the process ends. Another process's hold is waited
+    for up to ``wait_seconds``, then RunInUseError with ``busy()`` as its message."""
+    if fcntl is None:
+        yield
+        return
+    flags = os.O_RDONLY if path.is_dir() else os.O_RDONLY | os.O_CREAT
+    with storage_errors(path):
+        fd = os.open(path, flags, 0o644)
+    try:
+        deadline = time.monotonic() + wait_seconds
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError as exc:
+                if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    log.warning("%s: cannot hold it (%s); not claimed", path, exc)
+                    break
+                if time.monotonic() >= deadline:
+                    raise RunInUseError(busy()) from None
+                time.sleep(_CLAIM_POLL_SECONDS)
+        yield
+    finally:
+        os.close(fd)  # drops the lock
 
 
 class RunDirectory:
@@ -135,36 +164,20 @@ class RunDirectory:
         handler.setFormatter(logging.Formatter(_LOG_FORMAT))
         return handler
 
-    @contextlib.contextmanager
-    def claim(self, wait_seconds: float = 0.0) -> Iterator[None]:
+    def claim(self, wait_seconds: float = 0.0) -> contextlib.AbstractContextManager[None]:
         """Hold the folder for this process within the block (see the module's docstring).
 
         ``wait_seconds``: how long to wait for another holder to end before
         :class:`~textmesh4d.errors.RunInUseError`.
         """
-        if fcntl is None:
-            yield
-            return
-        fd = os.open(self.path, os.O_RDONLY)
-        try:
-            deadline = time.monotonic() + wait_seconds
-            while True:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except OSError as exc:
-                    if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                        log.warning("%s: cannot hold the folder (%s); not claimed", self.path, exc)
-                        break
-                    if time.monotonic() >= deadline:
-                        raise RunInUseError(
-                            f"{self.path} is being written by another process{self._holder()}; "
-                            "wait for it to end (or stop it) and run the command again"
-                        ) from None
-                    time.sleep(_CLAIM_POLL_SECONDS)
-            yield
-        finally:
-            os.close(fd)  # drops the lock
+        return hold(
+            self.path,
+            wait_seconds,
+            lambda: (
+                f"{self.path} is being written by another process{self._holder()}; "
+                "wait for it to end (or stop it) and run the command again"
+            ),
+        )
 
     def _holder(self) -> str:
         """`` (pid N)`` from progress.json when the file names one, else nothing."""

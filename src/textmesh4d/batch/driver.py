@@ -133,7 +133,7 @@ def execute_job(
         return {**result, **record, "started_at": started_at, "ended_at": time.time()}
     if is_remote(run_dir):
         try:
-            with scratch_run(run_dir) as (local, _):
+            with scratch_run(run_dir, wait_seconds) as (local, _):
                 result = _run_job(config, str(local))
         except TextMesh4DError as exc:  # a download or an upload failed
             result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}

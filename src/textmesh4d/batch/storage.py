@@ -35,6 +35,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from textmesh4d.errors import ConfigError, StorageError
+from textmesh4d.rundir import hold
 
 RUN_STATE_FILES = ("config.json", "metrics.json", "run.log", "checkpoints/latest.pt")
 """What a job downloads of its run before it starts: enough to resume it."""
@@ -274,40 +275,53 @@ class _CheckpointUploader(threading.Thread):
             self.halt.set()
 
 
+def scratch_folder(run_url: str) -> Path:
+    """``TMP/textmesh4d-job-<hash of the URL>``: the scratch folder of the run at ``run_url``."""
+    # one folder per run URL: a task killed with its worker leaves its copy behind, and the
+    # job's next attempt on this node replaces it instead of leaving another
+    digest = hashlib.sha256(run_url.encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}"
+
+
 @contextlib.contextmanager
-def scratch_run(run_url: str) -> Iterator[tuple[Path, _CheckpointUploader]]:
+def scratch_run(
+    run_url: str, wait_seconds: float = 0.0
+) -> Iterator[tuple[Path, _CheckpointUploader]]:
     """A local scratch copy of the run at ``run_url`` for one task.
 
     Downloads what the URL holds of the run (config, metrics, log, last checkpoint), uploads
     each new checkpoint while the block runs, and on leaving (success or failure) uploads the
     run directory, then removes the scratch folder (``TMP/textmesh4d-job-<hash of the URL>``,
-    so one job has one on a node). Upload failures raise StorageError.
+    so one job has one on a node). Upload failures raise StorageError. The folder is held
+    (``TMP/textmesh4d-job-<hash>.lock``, :func:`~textmesh4d.rundir.hold`): a task of a killed
+    driver still running the job on this node is waited for up to ``wait_seconds``, then
+    RunInUseError; one on another node is not seen.
     """
     store, rel = split_run_url(run_url)
-    # one folder per run URL: a task killed with its worker leaves its copy behind, and the
-    # job's next attempt on this node replaces it instead of leaving another
-    digest = hashlib.sha256(run_url.encode()).hexdigest()[:16]
-    scratch = Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}"
-    shutil.rmtree(scratch, ignore_errors=True)
-    scratch.mkdir(parents=True)
-    run_dir = scratch / rel
-    try:
-        for name in RUN_STATE_FILES:
-            store.get_file(f"{rel}/{name}", run_dir / name)
-        uploader = _CheckpointUploader(store, rel, run_dir)
-        uploader.start()
-        try:
-            yield run_dir, uploader
-        finally:
-            uploader.halt.set()
-            uploader.join()
-        if uploader.error is not None:
-            raise uploader.error
-        uploader.upload_if_changed()
-        if run_dir.is_dir():
-            store.upload_run(run_dir, rel)
-    finally:
+    scratch = scratch_folder(run_url)
+    lock = scratch.with_name(scratch.name + ".lock")
+    busy = f"{run_url} is being run by another task on this node; run the command again once it has ended"
+    with hold(lock, wait_seconds, lambda: busy):
         shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        run_dir = scratch / rel
+        try:
+            for name in RUN_STATE_FILES:
+                store.get_file(f"{rel}/{name}", run_dir / name)
+            uploader = _CheckpointUploader(store, rel, run_dir)
+            uploader.start()
+            try:
+                yield run_dir, uploader
+            finally:
+                uploader.halt.set()
+                uploader.join()
+            if uploader.error is not None:
+                raise uploader.error
+            uploader.upload_if_changed()
+            if run_dir.is_dir():
+                store.upload_run(run_dir, rel)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
 
 
 @contextlib.contextmanager
