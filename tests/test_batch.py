@@ -751,6 +751,53 @@ def test_a_scratch_run_waits_for_another_task_of_its_job_on_this_node(s3_server)
     assert _get("held/job/config.json") == b"{}" and not scratch.exists()
 
 
+def test_a_failed_upload_is_tried_again_and_a_lasting_one_fails_the_job_in_one_line(
+    s3_server, monkeypatch
+):
+    _need_s3(s3_server)
+    from textmesh4d.batch import storage
+    from textmesh4d.batch.storage import Store, scratch_run
+
+    monkeypatch.setattr(storage, "UPLOAD_RETRY_SECONDS", 0.05)
+    monkeypatch.setattr(storage, "FINAL_UPLOAD_TRIES", 3)
+    put, refusals, tries = Store.put_file, [0], []
+
+    def refusing(self, local, rel):
+        tries.append(rel)
+        if refusals[0] > 0:
+            refusals[0] -= 1
+            raise StorageError(f"cannot write {self.url(rel)}: the connection was reset")
+        return put(self, local, rel)
+
+    monkeypatch.setattr(Store, "put_file", refusing)
+
+    def wait_for(predicate):
+        deadline = time.monotonic() + 30
+        while not predicate():
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+
+    # two refusals in a row: the checkpoint goes up on the third try, while the job runs
+    refusals[0] = 2
+    with scratch_run(f"s3://{BUCKET}/flaky/job") as (local, uploader):
+        (local / "checkpoints").mkdir(parents=True, exist_ok=True)
+        (local / "checkpoints" / "latest.pt").write_bytes(b"step 10")
+        wait_for(lambda: uploader.failures == 0 and uploader.seen is not None)
+        assert _get("flaky/job/checkpoints/latest.pt") == b"step 10" and uploader.error is None
+        assert tries.count("job/checkpoints/latest.pt") == 3
+        (local / "metrics.json").write_text('{"finished": true}')
+    assert _get("flaky/job/metrics.json") == b'{"finished": true}'
+
+    # a store that stays away: the job ends with the store's one line; the last checkpoint
+    # that went up stays there to resume from
+    with pytest.raises(StorageError, match=r"^cannot write s3://test-bucket/flaky/job/\S+: the"):
+        with scratch_run(f"s3://{BUCKET}/flaky/job") as (local, uploader):
+            refusals[0] = 10**6
+            (local / "checkpoints" / "latest.pt").write_bytes(b"step 20")
+            wait_for(lambda: uploader.failures >= 2)
+    assert _get("flaky/job/checkpoints/latest.pt") == b"step 10"
+
+
 def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):
     _need_s3(s3_server)
     import boto3

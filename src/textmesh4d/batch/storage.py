@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import logging
 import os
 import shutil
 import tempfile
@@ -37,6 +38,8 @@ from pathlib import Path
 from textmesh4d.errors import ConfigError, StorageError
 from textmesh4d.rundir import hold
 
+log = logging.getLogger(__name__)
+
 RUN_STATE_FILES = ("config.json", "metrics.json", "run.log", "checkpoints/latest.pt")
 """What a job downloads of its run before it starts: enough to resume it."""
 CHECKPOINT_FILES = ("checkpoints/latest.pt", "config.json", "metrics.json")
@@ -44,6 +47,13 @@ CHECKPOINT_FILES = ("checkpoints/latest.pt", "config.json", "metrics.json")
 job move by it)."""
 UPLOAD_POLL_SECONDS = 0.2
 """Seconds between a job's looks at its checkpoint's modification time."""
+UPLOAD_RETRY_SECONDS = 1.0
+"""Wait after a failed upload before the next try; it doubles with each failure in a row."""
+UPLOAD_RETRY_MAX_SECONDS = 60.0
+"""The longest wait between two tries of an upload."""
+FINAL_UPLOAD_TRIES = 6
+"""Tries of a job's final upload (1 + 2 + 4 + 8 + 16 s of waits between them by default)
+before its StorageError ends the job."""
 
 
 def is_remote(uri: str | os.PathLike) -> bool:
@@ -241,14 +251,24 @@ class BatchView:
                 self.store.rm(f"{name}/{file}")
 
 
+def _retry_wait(failures: int) -> float:
+    """Seconds to wait after ``failures`` failed uploads in a row."""
+    return min(UPLOAD_RETRY_SECONDS * 2 ** (failures - 1), UPLOAD_RETRY_MAX_SECONDS)
+
+
 class _CheckpointUploader(threading.Thread):
-    """Uploads a run's checkpoint (with its config and metrics) whenever it changes."""
+    """Uploads a run's checkpoint (with its config and metrics) whenever it changes.
+
+    A failed upload is tried again after :func:`_retry_wait` (a newer checkpoint replaces the
+    one that failed), so a store that is away for a while loses nothing; the job goes on
+    meanwhile. ``error`` is the last failure while the newest checkpoint is not up."""
 
     def __init__(self, store: Store, rel: str, run_dir: Path) -> None:
         super().__init__(daemon=True, name="checkpoint-upload")
         self.store, self.rel, self.run_dir = store, rel, run_dir
         self.halt = threading.Event()
         self.error: BaseException | None = None
+        self.failures = 0
         self.seen = self._stamp()
 
     def _stamp(self) -> int | None:
@@ -258,21 +278,43 @@ class _CheckpointUploader(threading.Thread):
             return None
 
     def run(self) -> None:
-        while not self.halt.wait(UPLOAD_POLL_SECONDS):
+        while not self.halt.wait(
+            _retry_wait(self.failures) if self.failures else UPLOAD_POLL_SECONDS
+        ):
             self.upload_if_changed()
 
     def upload_if_changed(self) -> None:
         stamp = self._stamp()
         if stamp is None or stamp == self.seen:
             return
-        self.seen = stamp
         try:
             for name in CHECKPOINT_FILES:
                 if (self.run_dir / name).is_file():
                     self.store.put_file(self.run_dir / name, f"{self.rel}/{name}")
-        except BaseException as exc:  # reported when the job ends
-            self.error = exc
-            self.halt.set()
+        except Exception as exc:  # tried again; reported if the job's end cannot upload either
+            self.error, self.failures = exc, self.failures + 1
+            log.warning(
+                "checkpoint upload failed (%s); trying again in %.3g s",
+                exc,
+                _retry_wait(self.failures),
+            )
+            return
+        self.seen, self.error, self.failures = stamp, None, 0
+
+
+def _upload_with_retries(store: Store, run_dir: Path, rel: str) -> None:
+    """``store.upload_run`` tried :data:`FINAL_UPLOAD_TRIES` times; the last failure raised."""
+    for attempt in range(1, FINAL_UPLOAD_TRIES + 1):
+        try:
+            store.upload_run(run_dir, rel)
+            return
+        except StorageError as exc:
+            if attempt == FINAL_UPLOAD_TRIES:
+                raise
+            log.warning(
+                "upload of the run failed (%s); trying again in %.3g s", exc, _retry_wait(attempt)
+            )
+            time.sleep(_retry_wait(attempt))
 
 
 def scratch_folder(run_url: str) -> Path:
@@ -292,7 +334,9 @@ def scratch_run(
     Downloads what the URL holds of the run (config, metrics, log, last checkpoint), uploads
     each new checkpoint while the block runs, and on leaving (success or failure) uploads the
     run directory, then removes the scratch folder (``TMP/textmesh4d-job-<hash of the URL>``,
-    so one job has one on a node). Upload failures raise StorageError. The folder is held
+    so one job has one on a node). A failed upload is tried again (``UPLOAD_RETRY_SECONDS``,
+    doubling); the final one's StorageError, after ``FINAL_UPLOAD_TRIES``, fails the job, whose
+    last checkpoint that reached the store stays there to resume from. The folder is held
     (``TMP/textmesh4d-job-<hash>.lock``, :func:`~textmesh4d.rundir.hold`): a task of a killed
     driver still running the job on this node is waited for up to ``wait_seconds``, then
     RunInUseError; one on another node is not seen.
@@ -315,11 +359,8 @@ def scratch_run(
             finally:
                 uploader.halt.set()
                 uploader.join()
-            if uploader.error is not None:
-                raise uploader.error
-            uploader.upload_if_changed()
-            if run_dir.is_dir():
-                store.upload_run(run_dir, rel)
+            if run_dir.is_dir():  # the whole run, the newest checkpoint with it
+                _upload_with_retries(store, run_dir, rel)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
 
