@@ -21,6 +21,12 @@ vertices) over the ground truth's.
     python benchmarks/windows.py --part cost --full      # and the unwindowed W = L steps
     python benchmarks/windows.py --part quality --scenes tube flapping --steps 80
     python benchmarks/windows.py --threads 2 --json windows.json
+    python benchmarks/windows.py --part quality --seeds 0 1 2 3 4 5 6 7 8 9   # seed spread
+
+With ``--seeds`` the quality fits run once per seed (each seed draws its own cameras,
+windows and samples) and a last table gives, per scene and variant, the median, smallest
+and largest of the wrap ratio and of the Chamfer ratio over the seeds: one seed's wrap
+step is one pair of frames, so its ratio moves by tenths from seed to seed.
 """
 
 from __future__ import annotations
@@ -171,6 +177,25 @@ def quality(args, device) -> list[dict]:
     return rows
 
 
+def spread(rows: list[dict]) -> list[dict]:
+    """Per (scene, variant) of the quality rows: median, min and max of the two ratios."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["scene"], r["variant"]), []).append(r)
+    out = []
+    for (scene, variant), group in groups.items():
+        entry = {"scene": scene, "variant": variant, "seeds": [r["seed"] for r in group]}
+        for key in ("wrap_over_gt", "chamfer_over_full"):
+            values = [r[key] for r in group]
+            entry[key] = {
+                "median": statistics.median(values),
+                "min": min(values),
+                "max": max(values),
+            }
+        out.append(entry)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--part", choices=("cost", "quality", "both"), default="both")
@@ -187,6 +212,9 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=2, help="views per step")
     parser.add_argument("--metric-samples", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", help="quality fits once per seed, then their spread"
+    )
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, help="also write the results here")
@@ -218,19 +246,36 @@ def main() -> None:
                 f"{r['state_bytes'] / 2**20:>10.2f}"
             )
     if args.part in ("quality", "both"):
-        rows = quality(args, device)
-        info["quality"] = rows
-        print(f"fit quality, L={args.frames}, equal compute ({args.steps} steps at W=L)")
-        print(
-            f"{'scene':>9} {'variant':>10} {'steps':>6} {'Chamfer':>10} {'x W=L':>6} "
-            f"{'rest':>9} {'wrap/GT':>8} {'s':>6}"
-        )
-        for r in rows:
+        info["quality"] = []
+        for seed in args.seeds or [args.seed]:
+            args.seed = seed
+            rows = [{**r, "seed": seed} for r in quality(args, device)]
+            info["quality"] += rows
             print(
-                f"{r['scene']:>9} {r['variant']:>10} {r['steps']:>6} {r['chamfer_mean']:>10.3g} "
-                f"{r['chamfer_over_full']:>6.2f} {r['rest_chamfer_mean']:>9.3g} "
-                f"{r['wrap_over_gt']:>8.2f} {r['seconds']:>6.0f}"
+                f"fit quality, L={args.frames}, equal compute ({args.steps} steps at W=L), "
+                f"seed {seed}"
             )
+            print(
+                f"{'scene':>9} {'variant':>10} {'steps':>6} {'Chamfer':>10} {'x W=L':>6} "
+                f"{'rest':>9} {'wrap/GT':>8} {'s':>6}"
+            )
+            for r in rows:
+                print(
+                    f"{r['scene']:>9} {r['variant']:>10} {r['steps']:>6} "
+                    f"{r['chamfer_mean']:>10.3g} {r['chamfer_over_full']:>6.2f} "
+                    f"{r['rest_chamfer_mean']:>9.3g} {r['wrap_over_gt']:>8.2f} {r['seconds']:>6.0f}"
+                )
+        if args.seeds and len(args.seeds) > 1:
+            info["quality_spread"] = spread(info["quality"])
+            print(f"over {len(args.seeds)} seeds: median [smallest, largest]")
+            print(f"{'scene':>9} {'variant':>10} {'wrap/GT':>20} {'Chamfer x W=L':>20}")
+            for r in info["quality_spread"]:
+                w, c = r["wrap_over_gt"], r["chamfer_over_full"]
+                print(
+                    f"{r['scene']:>9} {r['variant']:>10} "
+                    f"{w['median']:>6.2f} [{w['min']:.2f}, {w['max']:.2f}]   "
+                    f"{c['median']:>6.2f} [{c['min']:.2f}, {c['max']:.2f}]"
+                )
     if args.json:
         args.json.write_text(json.dumps(info, indent=2) + "\n")
 
