@@ -253,7 +253,7 @@ class BatchView:
 
 def _retry_wait(failures: int) -> float:
     """Seconds to wait after ``failures`` failed uploads in a row."""
-    return min(UPLOAD_RETRY_SECONDS * 2 ** (failures - 1), UPLOAD_RETRY_MAX_SECONDS)
+    return min(UPLOAD_RETRY_SECONDS * 2 ** min(failures - 1, 30), UPLOAD_RETRY_MAX_SECONDS)
 
 
 class _CheckpointUploader(threading.Thread):
