@@ -181,7 +181,7 @@ class RunDirectory:
 
     def _holder(self) -> str:
         """`` (pid N)`` from progress.json when the file names one, else nothing."""
-        with contextlib.suppress(OSError, ValueError, AttributeError):
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
             pid = json.loads((self.path / PROGRESS_NAME).read_text())["pid"]
             return f" (pid {int(pid)})"
         return ""
