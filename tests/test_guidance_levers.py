@@ -24,6 +24,14 @@ def _sds(**kwargs):
     return build_guidance(config, "a corgi")
 
 
+def _inputs(device) -> tuple[torch.Tensor, Cameras]:
+    """The frames (VIEWS,1,16,16,3), requiring grad, and the cameras of every step here."""
+    frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
+    frames = frames.to(device).requires_grad_()
+    cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
+    return frames, cams.to(device)
+
+
 def _step(guidance):
     """(loss, d loss / d frames, encoder calls, UNet batch sizes) of one call."""
     calls, batches = [0], []
@@ -32,9 +40,7 @@ def _step(guidance):
         lambda m, a: calls.__setitem__(0, calls[0] + 1)
     )
     h2 = parts.unet.register_forward_pre_hook(lambda m, a: batches.append(a[0].shape[0]))
-    frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
-    frames.requires_grad_()
-    cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
+    frames, cams = _inputs("cpu")
     out = guidance(GuidanceInput(frames, cams, 5, 10))
     out.loss.backward()
     h1.remove()
@@ -90,10 +96,8 @@ def test_bf16_sdpa_on_cuda_is_the_fp32_math_result_to_bf16_tolerance():
             resolution=16, vae=VaeEncodeConfig(sample_posterior=False),
         )  # fmt: skip
         guidance = build_guidance(config, "a corgi", device="cuda")
-        frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
-        frames = frames.cuda().requires_grad_()
-        cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
-        out = guidance(GuidanceInput(frames, cams.to("cuda"), 5, 10))
+        frames, cams = _inputs("cuda")
+        out = guidance(GuidanceInput(frames, cams, 5, 10))
         out.loss.backward()
         results.append((out.loss.detach().cpu(), frames.grad.cpu()))
     (loss32, grad32), (loss16, grad16) = results
@@ -113,10 +117,8 @@ def test_compiled_unet_on_cuda_gives_the_eager_result_to_float_tolerance():
         config.loading.compile = compiled
         guidance = build_guidance(config, "a corgi", device="cuda")
         assert compiled == hasattr(guidance.components.unet, "_orig_mod")
-        frames = torch.rand(VIEWS, 1, 16, 16, 3, generator=torch.Generator().manual_seed(2))
-        frames = frames.cuda().requires_grad_()
-        cams = Cameras.orbit(torch.tensor([0.0, 10.0, 20.0]), torch.tensor([0.0, 90.0, 180.0]))
-        out = guidance(GuidanceInput(frames, cams.to("cuda"), 5, 10))
+        frames, cams = _inputs("cuda")
+        out = guidance(GuidanceInput(frames, cams, 5, 10))
         out.loss.backward()
         results.append((out.loss.detach().cpu(), frames.grad.cpu()))
     torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-4, atol=0)
