@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from test_export_formats import khronos_validate
-from test_viewer import CHROMIUM, CHROMIUM_ARGS
+from test_viewer import CHROMIUM, CHROMIUM_ARGS, NEEDS_CHROMIUM
 from textmesh4d.app.jobs import JobQueue, error_line
 from textmesh4d.app.runs import describe_progress, job_line, list_runs, write_job
 from textmesh4d.errors import RunStopped
@@ -343,9 +343,7 @@ def _viewer_canvas(page) -> np.ndarray:
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_the_page_generates_plays_downloads_and_lists_runs(tmp_path):
     from playwright.sync_api import sync_playwright
 

@@ -25,6 +25,10 @@ CHROMIUM = Path("/usr/bin/chromium")
 # Headless Chromium has no GPU here: WebGL runs on SwiftShader through ANGLE. --no-sandbox
 # because the tests may run as root (in containers and CI).
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
+NEEDS_CHROMIUM = pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
+)
+"""The skip of the tests that drive the browser."""
 
 
 def waving_flag(frames: int = 8) -> MeshSequence:
@@ -101,9 +105,7 @@ def test_server_serves_the_folder_and_three_only(tmp_path):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_page_plays_the_glb_in_headless_chromium(tmp_path):
     glb = write_glb(waving_flag(8), tmp_path / "flag.glb")
     problems: list[str] = []
@@ -144,9 +146,7 @@ def test_page_plays_the_glb_in_headless_chromium(tmp_path):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_page_plays_a_skinned_glb_and_shows_its_bones(tmp_path):
     from textmesh4d.export.gltf_skin import write_skinned_glb
     from textmesh4d.export.rig import RigConfig, rig_sequence
@@ -233,9 +233,7 @@ def test_view_command_serves_until_stopped(tmp_path):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_a_built_wheel_carries_a_working_viewer(tmp_path):
     # setup.py copies the page and the three.js files it imports into the wheel: the page
     # served from the wheel's copy alone must load the GLB without errors
@@ -293,9 +291,7 @@ def wave_and_bend(frames: int):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
     clips = wave_and_bend(8)
     glb = write_glb(clips, tmp_path / "flag.glb")
@@ -334,9 +330,7 @@ def test_page_lists_the_clips_and_plays_the_chosen_one_on_loop(tmp_path):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(
-    not CHROMIUM.exists(), reason="needs headless Chromium at /usr/bin/chromium (make browser)"
-)
+@NEEDS_CHROMIUM
 def test_page_skins_each_clip_of_a_rig_to_its_frames(tmp_path):
     from textmesh4d.export.gltf_skin import write_skinned_glb
     from textmesh4d.export.rig import RigConfig, rig_clips
