@@ -12,6 +12,7 @@ import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from textmesh4d.errors import ExportError
@@ -146,6 +147,14 @@ class MeshClips:
             out[name] = start
             start += seq.num_frames
         return out
+
+    def key_frames(self) -> dict[str, np.ndarray]:
+        """Clip name → (K,) index, among all clips' frames, of the frame shown at each of its
+        keyframes (:meth:`MeshSequence.key_frame`: a loop's last key is its frame 0 again)."""
+        return {
+            name: start + np.arange(self[name].num_keys) % self[name].num_frames
+            for name, start in self.starts().items()
+        }
 
     def items(self):
         return self.clips.items()

@@ -117,11 +117,10 @@ def write_glb(
             target["NORMAL"] = b.accessor(view, count, "VEC3")
 
     animations, names = [], []
-    for name, start in clips.starts().items():
+    for name, frames in clips.key_frames().items():
         seq = clips[name]
-        keys = np.arange(seq.num_keys)
         weights = np.zeros((seq.num_keys, total), np.float32)
-        weights[keys, start + keys % seq.num_frames] = 1.0  # a loop's last key: frame 0
+        weights[np.arange(seq.num_keys), frames] = 1.0  # a loop's last key: frame 0
         time_acc = b.array(seq.key_times().astype(np.float32), "SCALAR", target=None, bounds=True)
         weights_acc = b.array(weights.reshape(-1), "SCALAR", target=None)
         entry = {
@@ -174,7 +173,7 @@ def read_glb(path: str | Path) -> MeshSequence:
     split at UV seams are welded back through ``_CANONICAL_INDEX`` when the file has it
     (files from :func:`write_glb` do). A skinned mesh without morph targets (``textmesh4d
     rig``'s GLBs) is skinned at each keyframe of its animation
-    (:func:`~textmesh4d.export.gltf_skin.skinned_sequence`). :func:`read_glb_clips` reads
+    (:func:`~textmesh4d.export.gltf_skin.skinned_clips`). :func:`read_glb_clips` reads
     every animation.
     """
     return _read(Path(path), every=False)[0][1]

@@ -93,8 +93,8 @@ def rotation_quaternions(rotations: np.ndarray) -> np.ndarray:
     return q
 
 
-def joint_tracks(rig: Rig, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bind points (B,3), keyframe translations (L,B,3) and rotations (L,B,4) of the bones.
+def joint_tracks(rig: Rig, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bind points (B,3) and keyframe translations (L,B,3) of the bones.
 
     With a bone's joint at bind point c (world units, ``c = c_rig + offset``) and the
     inverse bind matrix translate(−c), a joint with rotation R and translation
@@ -104,17 +104,7 @@ def joint_tracks(rig: Rig, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     centers = rig.bind_positions()
     rot = rig.rotations.numpy()
     trans = np.einsum("lbij,bj->lbi", rot, centers) + rig.translations.numpy() + offset
-    return centers + offset, trans, rotation_quaternions(rot)
-
-
-def clip_keys(clips: MeshClips) -> dict[str, np.ndarray]:
-    """Clip name → (K,) index of the rig frame shown at each of its keyframes (the rig's
-    frames are every clip's, in order; a loop's last key is its frame 0 again)."""
-    out = {}
-    for name, start in clips.starts().items():
-        seq = clips[name]
-        out[name] = start + np.arange(seq.num_keys) % seq.num_frames
-    return out
+    return centers + offset, trans
 
 
 def check_rig(clips: MeshClips, rig: Rig) -> None:
@@ -169,7 +159,7 @@ def write_skinned_glb(
         attributes[f"JOINTS_{s}"] = b.array(joint, "VEC4", component)
         attributes[f"WEIGHTS_{s}"] = b.array(weights32[canon, cols], "VEC4")
 
-    centers, trans, _ = joint_tracks(rig, offset)
+    centers, trans = joint_tracks(rig, offset)
     rot = rig.rotations.numpy()
     ibm = np.tile(np.eye(4), (joints_count, 1, 1))
     ibm[1:, :3, 3] = -centers
@@ -178,7 +168,7 @@ def write_skinned_glb(
         ibm.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32), "MAT4", target=None
     )
     animations = []
-    for name, keys in clip_keys(clips).items():
+    for name, keys in clips.key_frames().items():
         seq = clips[name]
         time_acc = b.array(seq.key_times().astype(np.float32), "SCALAR", target=None, bounds=True)
         quats = rotation_quaternions(rot[keys])  # per clip: the short way between its keys
@@ -259,9 +249,12 @@ def read_skinned_glb(path: str | Path, animation: int = 0) -> dict[str, np.ndarr
     ``linear_blend_skinning(rest, weights, rotations, translations)`` gives the skinned
     frames; ``times`` (L,), ``fps``, ``loop`` and ``name`` (the animation's).
     """
-    path = Path(path)
-    glb = _Glb(path)
-    doc = glb.doc
+    return _skin_at(_Glb(Path(path)), animation)
+
+
+def _skin_at(glb: _Glb, animation: int) -> dict[str, np.ndarray | float]:
+    """:func:`read_skinned_glb` of the parsed file ``glb``."""
+    path, doc = glb.path, glb.doc
     try:
         node_index = next(i for i, n in enumerate(doc.get("nodes", [])) if "skin" in n)
     except StopIteration:
@@ -351,7 +344,7 @@ def skinned_clips(
         return None
     out = []
     for index in range(len(anims) if every else 1):
-        skin = read_skinned_glb(path, index)
+        skin = _skin_at(glb, index)
         if len(skin["rest"]) != rest.num_vertices:
             raise ExportError(f"{path}: the skinned mesh is not the file's first mesh")
         frames = linear_blend_skinning(
@@ -361,11 +354,3 @@ def skinned_clips(
             (skin["name"], MeshSequence(rest.mesh, frames.float(), skin["fps"], loop=skin["loop"]))
         )
     return unique_clip_names(out)
-
-
-def skinned_sequence(path: Path, rest: MeshSequence) -> MeshSequence:
-    """``rest`` (the one-frame reading of the GLB at ``path``) with the frames its skin
-    gives at each keyframe of the first animation; ``rest`` itself when the file has no
-    animated skin."""
-    clips = skinned_clips(path, rest, every=False)
-    return rest if clips is None else clips[0][1]

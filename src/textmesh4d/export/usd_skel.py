@@ -32,7 +32,7 @@ import numpy as np
 
 from textmesh4d.errors import ExportError
 from textmesh4d.export.clips import DEFAULT_CLIP, MeshClips
-from textmesh4d.export.gltf_skin import check_rig, clip_keys, rotation_quaternions
+from textmesh4d.export.gltf_skin import check_rig, rotation_quaternions
 from textmesh4d.export.rig import Rig
 from textmesh4d.export.sequence import MeshSequence, texture_to_png
 from textmesh4d.export.usd import USD_SUFFIXES, _define_stage, layer_data, texture_path
@@ -95,7 +95,7 @@ def write_usd_skel(
         skeleton.CreateRestTransformsAttr(Vt.Matrix4dArray(binds))
 
         prims = []
-        for name, keys in clip_keys(clips).items():
+        for name, keys in clips.key_frames().items():
             prim = "/Root/Skeleton/" + ("Animation" if clips.single else name)
             anim = UsdSkel.Animation.Define(stage, prim)
             anim.CreateJointsAttr(Vt.TokenArray(names))
