@@ -87,8 +87,8 @@ def import_file(path: str) -> None:
         raise JobError(f"{path}: Blender is asked to read {ext or 'this'} files")
 
 
-def meshes() -> list[bpy.types.Object]:
-    """The imported meshes, less the glTF importer's bone shapes."""
+def the_mesh(src: str) -> bpy.types.Object:
+    """The one imported mesh (the glTF importer's bone shapes aside); JobError for several."""
     shapes = {
         bone.custom_shape.name
         for o in bpy.context.scene.objects
@@ -100,7 +100,9 @@ def meshes() -> list[bpy.types.Object]:
     found = [o for o in objects if o.type == "MESH" and o.name not in shapes]
     if not found:
         raise JobError("the file holds no mesh")
-    return found
+    if len(found) > 1:
+        raise JobError(f"{src}: {len(found)} meshes; one is expected")
+    return found[0]
 
 
 def animated_id(obj: bpy.types.Object):
@@ -110,6 +112,11 @@ def animated_id(obj: bpy.types.Object):
     if obj.data.shape_keys is not None and obj.data.shape_keys.animation_data is not None:
         return obj.data.shape_keys
     return None
+
+
+def is_armature(holder) -> bool:
+    """Whether :func:`animated_id`'s ``holder`` is an armature (an Object; shape keys are not)."""
+    return holder is not None and holder.__class__.__name__ == "Object"
 
 
 def clips(holder, order: list[str] | None = None) -> list[tuple[str, bpy.types.Action | None]]:
@@ -177,9 +184,7 @@ def sample(job: dict) -> dict:
     glb = src.lower().endswith(".glb")
     scene = fresh_scene((glb and glb_fps(src)) or job.get("fps") or 24.0)
     import_file(src)
-    (obj, *others) = meshes()
-    if others:
-        raise JobError(f"{src}: {len(others) + 1} meshes; one is expected")
+    obj = the_mesh(src)
     holder = animated_id(obj)
     arrays, report = {}, []
     order = [a.get("name", "") for a in glb_json(src).get("animations", [])] if glb else None
@@ -212,7 +217,7 @@ def sample(job: dict) -> dict:
     fps_now = scene.render.fps / scene.render.fps_base
     uv = [layer.name for layer in obj.data.uv_layers]
     images = [list(i.size) for i in bpy.data.images if i.packed_file is not None or i.filepath]
-    kind = "armature" if holder is not None and holder.__class__.__name__ == "Object" else None
+    kind = "armature" if is_armature(holder) else None
     kind = kind or ("shape keys" if holder is not None else "cache")
     return {
         "clips": report,
@@ -292,9 +297,7 @@ def export(job: dict) -> dict:
     import_file(src)
     fps = job.get("fps") or scene.render.fps / scene.render.fps_base
     set_rate(scene, fps)  # the frames stay, their rate is the output's
-    (obj, *others) = meshes()
-    if others:
-        raise JobError(f"{src}: {len(others) + 1} meshes; one is expected")
+    obj = the_mesh(src)
     holder = animated_id(obj)
     animations = clips(holder, [a.get("name", "") for a in glb_json(src).get("animations", [])])
     # only the character: not the importer's bone shapes
@@ -304,7 +307,7 @@ def export(job: dict) -> dict:
         scene.frame_start = scene.frame_end = 0  # a still mesh
     written = []
     if fmt == "fbx":
-        armature = holder is not None and holder.__class__.__name__ == "Object"
+        armature = is_armature(holder)
         takes = not armature and holder is not None and len(animations) > 1
         if takes:
             shape_key_takes(obj, holder, animations, scene)
