@@ -134,6 +134,9 @@ def test_animate_with_clips_writes_one_glb_and_a_usd_per_clip(whole):
         "spin": "a box spinning",
     }
     assert "dynamic/spin/total" in metrics["loss_curves"]
+    # the run's frames are its first clip's, and so are its figures
+    assert metrics["geometry"] == metrics["clips"]["hop"]["geometry"]
+    assert metrics["loop_closure"] == metrics["clips"]["hop"]["loop_closure"]
     rig = json.loads((whole / "animation_rig.json").read_text())
     assert [c["frames"] for c in rig["clips"].values()] == [4, 3]
     assert (whole / "checkpoints" / "clip_hop.pt").is_file()

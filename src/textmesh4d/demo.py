@@ -41,7 +41,12 @@ from textmesh4d.dynamic.scenes import SceneName, load_scene
 from textmesh4d.dynamic.stage import DynamicResult, DynamicStage, DynamicStageConfig
 from textmesh4d.errors import ReferenceDataError, RunInterrupted, is_interrupt
 from textmesh4d.geometry.mesh import Mesh, Normalization, load_mesh, save_obj
-from textmesh4d.geometry.metrics import MetricsConfig, loop_closure, sequence_metrics
+from textmesh4d.geometry.metrics import (
+    LOOP_CLOSURE_MIN_FRAMES,
+    MetricsConfig,
+    loop_closure,
+    sequence_metrics,
+)
 from textmesh4d.guidance.reference import ReferenceGuidance, ReferenceGuidanceConfig
 from textmesh4d.render.camera import Cameras
 from textmesh4d.rundir import RunDirectory
@@ -351,7 +356,7 @@ def _export(
 
 def _loop_figures(frames: torch.Tensor, gt_frames: torch.Tensor | None = None) -> dict:
     """metrics.json's ``loop_closure`` (and the ground truth's); none for under 3 frames."""
-    if frames.shape[0] < 3:
+    if frames.shape[0] < LOOP_CLOSURE_MIN_FRAMES:
         return {}
     out = {"loop_closure": loop_closure(frames)}
     if gt_frames is not None:

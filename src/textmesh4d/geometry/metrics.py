@@ -436,6 +436,10 @@ def _surface_samples(vertices: Tensor, faces: Tensor, cfg: MetricsConfig) -> Ten
     return interpolate_points(vertices, faces, face_index, barycentric)
 
 
+LOOP_CLOSURE_MIN_FRAMES = 3
+"""Frames :func:`loop_closure` needs (with two, the wrap step is the other step)."""
+
+
 def loop_closure(frames: Tensor) -> dict[str, float | None]:
     """How seamlessly ``frames: (L,V,3)`` (L ≥ 3) loop: the wrap step L−1 → 0 against the others.
 
@@ -452,7 +456,7 @@ def loop_closure(frames: Tensor) -> dict[str, float | None]:
     A ratio is None when its median is 0 (below 1e-12 of the displacements: no motion
     between those frames). Float64.
     """
-    if frames.ndim != 3 or frames.shape[-1] != 3 or frames.shape[0] < 3:
+    if frames.ndim != 3 or frames.shape[-1] != 3 or frames.shape[0] < LOOP_CLOSURE_MIN_FRAMES:
         raise MeshError(f"loop closure needs frames (L,V,3) with L ≥ 3, got {tuple(frames.shape)}")
     x = frames.detach().to(torch.float64)
     steps = x[1:] - x[:-1]  # (L-1,V,3)

@@ -128,7 +128,11 @@ class ClipRunner:
 
     def metrics(self, canonical: Mesh) -> dict[str, Any]:
         """metrics.json's ``clips``: each clip's prompt, frames, loop and geometry figures."""
-        from textmesh4d.geometry.metrics import loop_closure, sequence_metrics
+        from textmesh4d.geometry.metrics import (
+            LOOP_CLOSURE_MIN_FRAMES,
+            loop_closure,
+            sequence_metrics,
+        )
 
         rest = canonical.vertices.detach().cpu()
         faces = canonical.faces.cpu()
@@ -141,6 +145,6 @@ class ClipRunner:
                 "loop": self.dynamic_config(i).loop,
                 "geometry": sequence_metrics(frames, rest, faces),
             }
-            if frames.shape[0] >= 3:
+            if frames.shape[0] >= LOOP_CLOSURE_MIN_FRAMES:
                 out[clip.name]["loop_closure"] = loop_closure(frames)
         return out

@@ -498,20 +498,31 @@ class _Run:
         return metrics
 
     def final_metrics(self) -> dict[str, Any]:
-        from textmesh4d.geometry.metrics import loop_closure, sequence_metrics
+        from textmesh4d.geometry.metrics import (
+            LOOP_CLOSURE_MIN_FRAMES,
+            loop_closure,
+            sequence_metrics,
+        )
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
-        out: dict[str, Any] = {
-            "geometry": sequence_metrics(
-                self.frames.cpu(), canonical.vertices.detach().cpu(), canonical.faces.cpu()
-            ),
-            "exports": {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()},
-        }
-        if self.frames.shape[0] >= 3:
-            out["loop_closure"] = loop_closure(self.frames.cpu())
+        exports = {k: str(v.relative_to(self.run.path)) for k, v in self.exports.items()}
         if self.clip_runner is not None:
-            out["clips"] = self.clip_runner.metrics(canonical)
+            # the run's frames are its first clip's: their figures are that clip's
+            clips = self.clip_runner.metrics(canonical)
+            first = clips[self.clip_runner.clips[0].name]
+            out: dict[str, Any] = {"geometry": first["geometry"], "exports": exports}
+            if "loop_closure" in first:
+                out["loop_closure"] = first["loop_closure"]
+            out["clips"] = clips
+        else:
+            frames = self.frames.cpu()
+            geometry = sequence_metrics(
+                frames, canonical.vertices.detach().cpu(), canonical.faces.cpu()
+            )
+            out = {"geometry": geometry, "exports": exports}
+            if frames.shape[0] >= LOOP_CLOSURE_MIN_FRAMES:
+                out["loop_closure"] = loop_closure(frames)
         self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
         self.memory.stop()
