@@ -63,7 +63,6 @@ from textmesh4d.dynamic.windows import (
 from textmesh4d.errors import ConfigError
 from textmesh4d.geometry.jacobian_field import JacobianDeformationField
 from textmesh4d.geometry.mesh import Mesh
-from textmesh4d.geometry.poisson import PoissonSolver
 from textmesh4d.geometry.regularizers import ArapRegularizer, dof_loss
 from textmesh4d.geometry.sampling import sample_surface
 from textmesh4d.guidance.base import Guidance, GuidanceInput, GuidanceOutput
@@ -252,11 +251,6 @@ class DynamicStage:
     def field(self) -> JacobianDeformationField | None:
         """The Jacobian deformation field (``deformation="jacobian"``), else None."""
         return getattr(self.deformation, "field", None)
-
-    @property
-    def solver(self) -> PoissonSolver | None:
-        """The Poisson solver of the canonical mesh (``deformation="jacobian"``), else None."""
-        return getattr(self.deformation, "solver", None)
 
     @property
     def vertex_offsets(self) -> Tensor | None:

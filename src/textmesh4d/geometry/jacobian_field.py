@@ -112,18 +112,9 @@ class JacobianDeformationField(nn.Module):
         """R_i (L,3,3) from the 6D parameters."""
         return rotation_6d_to_matrix(self.rotations)
 
-    def rigid(
-        self, points: Tensor, rotations: Tensor | None = None, translations: Tensor | None = None
-    ) -> Tensor:
-        """Apply frame i's rigid motion to ``points[i]``: (L,V,3) → (L,V,3), about ``centre``.
-
-        ``rotations (W,6)`` and ``translations (W,3)`` replace the field's own (then
-        ``points`` is (W,V,3)): the motions of a subset of the frames.
-        """
-        rot = self.rotation_matrices() if rotations is None else rotation_6d_to_matrix(rotations)
-        shift = self.translations if translations is None else translations
-        local = points - self.centre
-        return local @ rot.transpose(1, 2) + self.centre + shift[:, None]
+    def rigid(self, points: Tensor) -> Tensor:
+        """Apply frame i's rigid motion to ``points[i]``: (L,V,3) → (L,V,3), about ``centre``."""
+        return _rigid(points, self.centre, self.rotations, self.translations)
 
     def static_vertices(self) -> Tensor:
         """V_s = Poisson(J^s) (V,3)."""
@@ -134,3 +125,18 @@ class JacobianDeformationField(nn.Module):
         static = self.static_jacobians()[None]
         solved = self.solver.solve(torch.cat([static, static + self.frame_offsets]))
         return solved[0], self.rigid(solved[1:])
+
+    def frames_of(self, offsets: Tensor, rotations: Tensor, translations: Tensor) -> Tensor:
+        """Frames (W,V,3) of W frames' Jacobian offsets ``offsets (W,F,3,3)``, 6D rotations
+        ``rotations (W,6)`` and ``translations (W,3)`` (e.g. a window's gathered
+        parameters): one solve of the W right-hand sides J^s + ΔJ_i (not J^s's: V_s is
+        fixed)."""
+        solved = self.solver.solve(self.static_jacobians()[None] + offsets)
+        return _rigid(solved, self.centre, rotations, translations)
+
+
+def _rigid(points: Tensor, centre: Tensor, rotations: Tensor, translations: Tensor) -> Tensor:
+    """``points (W,V,3)`` of W frames, each turned by its 6D rotation ``rotations (W,6)``
+    about ``centre (3,)`` and moved by ``translations (W,3)``."""
+    local = points - centre
+    return local @ rotation_6d_to_matrix(rotations).transpose(1, 2) + centre + translations[:, None]

@@ -2,9 +2,9 @@
 
 Frame i is V_i = R_i(Poisson(V_s, F, J^s + ΔJ_i)) + t_i
 (:class:`~textmesh4d.geometry.jacobian_field.JacobianDeformationField`, which holds the
-parameters); a window's frames take one Poisson solve of W right-hand sides (and the
-canonical one). Terms: G-SR over the window's Jacobians, and the smoothness of Jacobians,
-rotations and translations along the window's chain.
+parameters); a window's frames take one Poisson solve of W right-hand sides. Terms: G-SR
+over the window's Jacobians, and the smoothness of Jacobians, rotations and translations
+along the window's chain.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from textmesh4d.dynamic.deformations.base import Deformation, LossTerm, frame_vi
 from textmesh4d.dynamic.windows import Window
 from textmesh4d.geometry.jacobian_field import JacobianDeformationField
 from textmesh4d.geometry.mesh import Mesh
-from textmesh4d.geometry.poisson import PoissonSolver
 from textmesh4d.geometry.regularizers import gsr_loss, smoothness_loss
 
 if TYPE_CHECKING:
@@ -34,10 +33,7 @@ class JacobianDeformation(Deformation):
         self, mesh: Mesh, config: DynamicStageConfig, static_offsets: Tensor | None = None
     ) -> None:
         self.config = config
-        self.solver = PoissonSolver(mesh.vertices, mesh.faces)
-        self.field = JacobianDeformationField(
-            mesh.vertices, mesh.faces, config.num_frames, solver=self.solver
-        )
+        self.field = JacobianDeformationField(mesh.vertices, mesh.faces, config.num_frames)
         """The field; its (L, ...) parameters hold the current values of every frame."""
         self.field.to(mesh.vertices.device)
         if static_offsets is not None:
@@ -63,12 +59,8 @@ class JacobianDeformation(Deformation):
 
     def frames(self, indices: Tensor | None = None) -> Tensor:
         idx = self._all(indices)
-        static = self.field.static_jacobians()[None]
-        offsets = gather(self.offsets, idx)
-        solved = self.solver.solve(torch.cat([static, static + offsets]))
-        return self.field.rigid(
-            solved[1:], gather(self.rotations, idx), gather(self.translations, idx)
-        )
+        gathered = (gather(p, idx) for p in (self.offsets, self.rotations, self.translations))
+        return self.field.frames_of(*gathered)
 
     def param_groups(self) -> list[dict]:
         cfg = self.config
