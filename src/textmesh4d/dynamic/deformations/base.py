@@ -79,6 +79,10 @@ class Deformation(abc.ABC):
     def frames(self, indices: Tensor | None = None) -> Tensor:
         """Vertices (W,V,3) of frames ``indices (W,)`` (all L when None), differentiable."""
 
+    def frame_indices(self, indices: Tensor | None) -> Tensor:
+        """``indices``, or all L frames' (L,) when None (what :meth:`frames` takes)."""
+        return torch.arange(self.num_frames) if indices is None else indices
+
     @abc.abstractmethod
     def param_groups(self) -> list[dict]:
         """Adam groups ``{"params": [per-frame views...], "lr": ..., "name": ...}``."""

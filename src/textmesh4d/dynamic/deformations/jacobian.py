@@ -50,15 +50,12 @@ class JacobianDeformation(Deformation):
     def num_frames(self) -> int:
         return self.field.num_frames
 
-    def _all(self, indices: Tensor | None) -> Tensor:
-        return torch.arange(self.num_frames) if indices is None else indices
-
     def jacobians(self, indices: Tensor, with_grad: Tensor | None = None) -> Tensor:
         """Ĵ_i = J^s + ΔJ_i (W,F,3,3) of frames ``indices``."""
         return self.field.static_jacobians()[None] + gather(self.offsets, indices, with_grad)
 
     def frames(self, indices: Tensor | None = None) -> Tensor:
-        idx = self._all(indices)
+        idx = self.frame_indices(indices)
         gathered = (gather(p, idx) for p in (self.offsets, self.rotations, self.translations))
         return self.field.frames_of(*gathered)
 

@@ -56,7 +56,7 @@ class HandleRigDeformation(Deformation):
         return self.rig.num_frames
 
     def frames(self, indices: Tensor | None = None) -> Tensor:
-        idx = torch.arange(self.num_frames) if indices is None else indices
+        idx = self.frame_indices(indices)
         return self.rig.frames_of(gather(self.rotations, idx), gather(self.translations, idx))
 
     def param_groups(self) -> list[dict]:

@@ -47,7 +47,7 @@ class VertexDeformation(Deformation):
         return int(self.vertex_offsets.shape[0])
 
     def frames(self, indices: Tensor | None = None) -> Tensor:
-        idx = torch.arange(self.num_frames) if indices is None else indices
+        idx = self.frame_indices(indices)
         return self.canonical + gather(self.views, idx)
 
     def param_groups(self) -> list[dict]:
