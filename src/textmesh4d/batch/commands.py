@@ -138,13 +138,9 @@ def report_command(
     from textmesh4d.batch.storage import open_store, pulled
 
     store = open_store(directory)
-    if not store.remote:
-        html, csv = write_report(directory)
-        typer.echo(f"wrote {html}")
-        typer.echo(f"wrote {csv}")
-        return
-    with pulled(directory) as (view, files):
-        write_report(view, files=files)
-        for name in (REPORT_HTML, REPORT_CSV):
-            store.put_file(view / name, name)
-            typer.echo(f"wrote {store.url(name)}")
+    with pulled(directory) as (view, files):  # a local folder is its own view
+        written = write_report(view, files=files)
+        for name, path in zip((REPORT_HTML, REPORT_CSV), written):
+            if store.remote:
+                store.put_file(path, name)
+            typer.echo(f"wrote {store.url(name) if store.remote else path}")

@@ -357,9 +357,10 @@ def _run_batch(jobs, view: BatchView, config: BatchConfig, progress, command):
 
     out, store = view.path, view.store
     if store.remote:
-        files = store.files()
-        busy = bool(files) and MANIFEST_NAME not in files
-        if store.get_file(MANIFEST_NAME, manifest_path(out)):
+        # a batch's manifest says it is one; only a URL without one is listed
+        has_manifest = store.get_file(MANIFEST_NAME, manifest_path(out))
+        busy = not has_manifest and bool(store.files())
+        if has_manifest:
             view.pull([job.name for job in jobs])
     else:
         if out.exists() and not out.is_dir():

@@ -144,13 +144,7 @@ class Store:
         self._call("write", "", self.fs.rm_file, self._key(rel))
 
     def files(self, rel: str = "") -> set[str]:
-        """Every file under ``rel``, as paths relative to the URL (empty when none)."""
-        if not self.remote:
-            base = local_path(self.uri)
-            top = base / rel
-            if not top.is_dir():
-                return set()
-            return {str(p.relative_to(base)) for p in top.rglob("*") if p.is_file()}
+        """Every file under ``rel`` of a URL, as paths relative to it (empty when none)."""
         try:
             found = self.fs.find(self._key(rel))
         except FileNotFoundError:
