@@ -27,7 +27,6 @@ import datetime
 import hashlib
 import json
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -55,15 +54,6 @@ def cpu_flags() -> set[str]:
         return set()
     match = re.search(r"^flags\s*:\s*(.*)$", text, re.M)
     return set(match.group(1).split()) if match else set()
-
-
-def cpu_model() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor()
-    match = re.search(r"^model name\s*:\s*(.*)$", text, re.M)
-    return match.group(1).strip() if match else platform.processor()
 
 
 def isa_env(isa: str) -> dict[str, str]:
@@ -210,9 +200,11 @@ def main() -> None:
                     "bound_over_max": bound / largest if largest else None,
                 }
             )
+    from textmesh4d.doctor import cpu_name
+
     report = {
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "cpu": cpu_model(),
+        "cpu": cpu_name(),
         "cpu_avx512f": "avx512f" in flags,
         "skipped_isas": skipped,
         "configs": {c: r["info"] for c, r in runs.items()},

@@ -100,16 +100,6 @@ def peak_memory(preset: str, device: str) -> list[PeakMemory]:
 
 
 # ----------------------------------------------------------------------- the device
-def _meminfo_bytes(field_name: str) -> int | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith(field_name + ":"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
 def cpu_name() -> str:
     """The CPU's model name (/proc/cpuinfo), else what the platform module says."""
     try:
@@ -128,6 +118,7 @@ def detect_device(name: str = "auto") -> DeviceInfo:
     import torch
 
     from textmesh4d.flops import gpu_peak
+    from textmesh4d.memory import meminfo_bytes
 
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {name}: torch {torch.__version__} sees no CUDA device")
@@ -141,8 +132,8 @@ def detect_device(name: str = "auto") -> DeviceInfo:
             return DeviceInfo(label, "cuda", total, free, 0.0, "unknown card: no peak on file")
         return DeviceInfo(label, "cuda", total, free, match.tflops, match.source)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    total = _meminfo_bytes("MemTotal") or 0
-    free = _meminfo_bytes("MemAvailable") or total
+    total = meminfo_bytes("MemTotal") or 0
+    free = meminfo_bytes("MemAvailable") or total
     tflops = (cores or 1) * CPU_CLOCK_HZ * CPU_FLOPS_PER_CYCLE / 1e12
     source = f"estimate: {cores} cores × {CPU_CLOCK_HZ / 1e9:.1f} GHz × {CPU_FLOPS_PER_CYCLE} FLOP"
     return DeviceInfo(cpu_name(), "cpu", total, free, tflops, source)

@@ -25,19 +25,31 @@ import torch
 log = logging.getLogger(__name__)
 
 _STATUS = Path("/proc/self/status")
+_MEMINFO = Path("/proc/meminfo")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 MIB = 2**20
 
 
-def _status_kib(field: str) -> int | None:
-    """A ``kB`` field of /proc/self/status (VmHWM, VmRSS), or None where unavailable."""
+def _proc_kib(path: Path, field: str) -> int | None:
+    """A ``kB`` field of a /proc file such as /proc/self/status, or None where unavailable."""
     try:
-        for line in _STATUS.read_text().splitlines():
+        for line in path.read_text().splitlines():
             if line.startswith(field + ":"):
                 return int(line.split()[1])
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def _status_kib(field: str) -> int | None:
+    """A ``kB`` field of /proc/self/status (VmHWM, VmRSS), or None where unavailable."""
+    return _proc_kib(_STATUS, field)
+
+
+def meminfo_bytes(field: str) -> int | None:
+    """A field of /proc/meminfo (MemTotal, MemAvailable) in bytes, or None where unavailable."""
+    kib = _proc_kib(_MEMINFO, field)
+    return None if kib is None else kib * 1024
 
 
 def reset_peak_rss() -> bool:

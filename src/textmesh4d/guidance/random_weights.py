@@ -47,11 +47,16 @@ EMBEDDING_STD = 0.02
 """Standard deviation of random token and position embeddings (CLIP's own init)."""
 
 
+def is_modelscope(model: str) -> bool:
+    """Whether the video model id ``model`` names ModelScope T2V (else ZeroScope's shape)."""
+    return "text-to-video-ms" in model or "modelscope" in model.lower()
+
+
 def config_folders(kind: TinyKind, model: str = "") -> tuple[Path, Path]:
     """(folder of the UNet/VAE/text-encoder configs, folder of the tokenizer/scheduler configs)."""
     if kind is not TinyKind.VIDEO:
         return SD21_BASE_CONFIGS, SD21_BASE_CONFIGS
-    if "text-to-video-ms" in model or "modelscope" in model.lower():
+    if is_modelscope(model):
         return MODELSCOPE_CONFIGS, MODELSCOPE_CONFIGS
     return ZEROSCOPE_CONFIGS, MODELSCOPE_CONFIGS
 

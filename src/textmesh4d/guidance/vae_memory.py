@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import json
 from functools import lru_cache
-from pathlib import Path
 
 import torch
+
+from textmesh4d.memory import meminfo_bytes
 
 FREE_FRACTION = 0.5
 """Share of the free memory the kept activations may take (the UNet forward, the render
@@ -26,13 +27,7 @@ def free_memory_bytes(device: torch.device) -> int:
     """Free memory of ``device`` now: CUDA's free memory, or the CPU's available RAM."""
     if device.type == "cuda":
         return int(torch.cuda.mem_get_info(device)[0])
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0  # unknown: checkpoint
+    return meminfo_bytes("MemAvailable") or 0  # unknown: checkpoint
 
 
 @lru_cache(maxsize=16)

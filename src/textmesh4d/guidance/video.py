@@ -85,8 +85,9 @@ class VideoSDS(LatentScoreDistillation):
     def native_frames(self) -> int:
         if self.config.native_frames is not None:
             return self.config.native_frames
-        model = self.config.model.lower()
-        return 16 if ("text-to-video-ms" in model or "modelscope" in model) else 24
+        from textmesh4d.guidance.random_weights import is_modelscope
+
+        return 16 if is_modelscope(self.config.model.lower()) else 24
 
     def on_device_change(self, device: torch.device) -> None:
         self.prompts = self.prompts.to(device)
