@@ -171,12 +171,10 @@ def _time(seconds: float) -> str:
 def run_estimate(cfg, device: DeviceInfo) -> tuple[float, float, float]:
     """(FLOPs of the run, seconds at ``device``'s peak, seconds at 40 % of it)."""
     from textmesh4d.flops import PLAUSIBLE_UTILIZATION
-    from textmesh4d.flops_phases import phase_counts, run_flops
+    from textmesh4d.flops_phases import dynamic_phase_count, phase_counts, run_flops
 
-    phases = phase_counts(cfg)
-    if cfg.from_mesh:  # the static stage is skipped
-        phases = [p for p in phases if p.phase == "dynamic"]
-    flops = run_flops(phases)
+    # a run from a mesh skips the static stage: its phases are not even counted
+    flops = run_flops([dynamic_phase_count(cfg)] if cfg.from_mesh else phase_counts(cfg))
     if device.tflops <= 0:
         return flops, float("inf"), float("inf")
     peak = flops / (device.tflops * 1e12)

@@ -216,16 +216,17 @@ def unet_call(
     latent_shape: tuple[int, ...],
     *,
     context_dim: int | None = None,
-    camera_dim: int | None = None,
 ) -> tuple[float, int]:
     """(FLOPs, peak live activation bytes) of one no-gradient UNet call on ``latent_shape``
-    ((B,C,h,w), or (B,C,L,h,w) for a 3D UNet), text context of 77 tokens."""
+    ((B,C,h,w), or (B,C,L,h,w) for a 3D UNet), text context of 77 tokens, and the camera
+    input of its size where the UNet projects one (MVDream's)."""
     p = next(unet.parameters())
     dim = context_dim or int(unet.config.cross_attention_dim)
     x = torch.zeros(latent_shape, device=p.device, dtype=p.dtype)
     t = torch.zeros(latent_shape[0], device=p.device, dtype=torch.long)
     ctx = torch.zeros(latent_shape[0], 77, dim, device=p.device, dtype=p.dtype)
     kwargs = {"encoder_hidden_states": ctx}
+    camera_dim = unet.config.get("projection_class_embeddings_input_dim")
     if camera_dim:
         kwargs["class_labels"] = torch.zeros(
             latent_shape[0], camera_dim, device=p.device, dtype=p.dtype

@@ -139,8 +139,8 @@ def _tiny_modules(kind: str) -> dict:
 
 
 @lru_cache(maxsize=16)
-def _unet(unet, shape: tuple[int, ...], camera_dim: int | None) -> tuple[float, int]:
-    return unet_call(unet, shape, camera_dim=camera_dim)
+def _unet(unet, shape: tuple[int, ...]) -> tuple[float, int]:
+    return unet_call(unet, shape)
 
 
 @lru_cache(maxsize=16)
@@ -158,12 +158,12 @@ def _recomputes(vae, activations_fit: bool) -> bool:
     return vae.checkpoint and not (vae.checkpoint_auto and activations_fit)
 
 
-def _image_prior(name, prior, kind, dtype_name, images: int, side: int, camera_dim=None, fit=False):
+def _image_prior(name, prior, kind, dtype_name, images: int, side: int, fit=False):
     """Components, weight bytes, peak activation bytes of an image prior on ``images`` views."""
     images = min(images, getattr(prior, "views_per_step", None) or images)
     m = _modules(prior, kind, dtype_name)
     c, h, w = _latent(m["vae"], side, side)
-    unet_flops, unet_peak = _unet(m["unet"], (2 * images, c, h, w), camera_dim)
+    unet_flops, unet_peak = _unet(m["unet"], (2 * images, c, h, w))
     enc = _encode(m["vae"], side, side)
     vae = prior.vae
     comps = encode_components(name, enc, images, _recomputes(vae, fit), vae.frames_with_grad)
@@ -202,16 +202,13 @@ def phase_counts(
     ``dtype_name`` (the weights' bytes; the FLOPs do not depend on it). ``activations_fit``:
     the device holds the encoders' activations, so ``checkpoint_auto`` encodes recompute
     nothing (a large card); otherwise they are counted as checkpointed."""
-    from textmesh4d.guidance.tiny import CAMERA_DIM
-
-    s, d, p = cfg.static, cfg.dynamic, cfg.priors
+    s, p = cfg.static, cfg.priors
     mv, two_d = p.mvdream, p.static_2d_config
     views = s.views.views
     faces = s.marching_cubes.target_faces
     fwd, bwd, hashgrid = neus_flops_per_sample(s.neus)
-    camera_dim = CAMERA_DIM if mv.loading.weights.value == "tiny-random" else 16
     mv_comps, mv_w, mv_a = _image_prior(
-        "MVDream", mv, "mvdream", dtype_name, mv.n_views, mv.resolution, camera_dim, activations_fit
+        "MVDream", mv, "mvdream", dtype_name, mv.n_views, mv.resolution, fit=activations_fit
     )
     sd_side = two_d.resolution or (16 if two_d.loading.weights.value == "tiny-random" else 512)
     sd_comps, sd_w, sd_a = _image_prior(
@@ -267,15 +264,23 @@ def phase_counts(
             max(mv_a, sd_a),
         )
     )
-    phases.append(_dynamic_phase(d, p.video, faces, dtype_name, activations_fit))
+    phases.append(dynamic_phase_count(cfg, dtype_name, activations_fit))
     return phases
+
+
+def dynamic_phase_count(
+    cfg, dtype_name: str = "float16", activations_fit: bool = False
+) -> PhaseCount:
+    """The dynamic phase of :func:`phase_counts` alone (a run from a mesh has no other)."""
+    faces = cfg.static.marching_cubes.target_faces
+    return _dynamic_phase(cfg.dynamic, cfg.priors.video, faces, dtype_name, activations_fit)
 
 
 def _dynamic_phase(d, video, faces: int, dtype_name: str, fit: bool) -> PhaseCount:
     m = _modules(video, "video", dtype_name)
     frames, b = d.num_frames, d.views_per_step
     c, h, w = _latent(m["vae"], video.height, video.width)
-    unet_flops, unet_peak = _unet(m["unet"], (2 * b, c, frames, h, w), None)
+    unet_flops, unet_peak = _unet(m["unet"], (2 * b, c, frames, h, w))
     enc = _encode(m["vae"], video.height, video.width)
     vae = video.vae
     comps = [
