@@ -434,11 +434,14 @@ def doctor(
 
 
 def _run_pipeline(
-    prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips=()
-) -> None:
+    prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips,
+    *, window, loop, seconds, fps, blender,
+) -> None:  # fmt: skip
     """Shared body of ``generate`` and ``animate``: a new run, or ``--resume`` of an old one.
 
-    ``clips``: the run's named clips (:func:`~textmesh4d.pipeline.clips.clips_from_options`)."""
+    ``clips``: the run's named clips (:func:`~textmesh4d.pipeline.clips.clips_from_options`);
+    ``window``, ``loop``, ``seconds``, ``fps`` and ``blender``: their options, entered as
+    overrides before ``--set``'s."""
     import re as _re
 
     from textmesh4d.config import validate
@@ -448,6 +451,11 @@ def _run_pipeline(
     from textmesh4d.pipeline import resume as _resume
     from textmesh4d.rundir import default_run_path
 
+    overrides = [
+        *_pipeline_clip(window, loop, seconds, fps, frames, resume),
+        *_blender_set(blender),
+        *(overrides or []),
+    ]
     if resume is not None:
         others = {"a prompt": prompt, "a mesh": mesh, "--out": out, "--seed": seed}
         others |= {"--frames": frames, "--set": overrides or None, "--force": force or None}
@@ -552,14 +560,10 @@ def generate(
     With ``--clip NAME=PROMPT`` (repeatable) the prompt is the object's, and each clip is a
     dynamic stage of its own on the one mesh."""
     clips = _clips(clip, clip_frames, clip_seconds, clip_loop)
-    overrides = [
-        *_pipeline_clip(window, loop, seconds, fps, frames, resume),
-        *_blender_set(blender),
-        *(overrides or []),
-    ]
     _run_pipeline(
-        prompt, from_mesh, out, preset, seed, frames, overrides or None, force, resume, quiet, clips
-    )
+        prompt, from_mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips,
+        window=window, loop=loop, seconds=seconds, fps=fps, blender=blender,
+    )  # fmt: skip
 
 
 @app.command("animate")
@@ -596,14 +600,10 @@ def animate(
         from textmesh4d.errors import ConfigError
 
         raise ConfigError('usage: textmesh4d animate MESH "prompt" (or --resume RUN_DIR)')
-    overrides = [
-        *_pipeline_clip(window, loop, seconds, fps, frames, resume),
-        *_blender_set(blender),
-        *(overrides or []),
-    ]
     _run_pipeline(
-        prompt, mesh, out, preset, seed, frames, overrides or None, force, resume, quiet, clips
-    )
+        prompt, mesh, out, preset, seed, frames, overrides, force, resume, quiet, clips,
+        window=window, loop=loop, seconds=seconds, fps=fps, blender=blender,
+    )  # fmt: skip
 
 
 def _blender_set(blender: Path | None) -> list[str]:
