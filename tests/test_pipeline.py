@@ -137,6 +137,23 @@ def test_sigkill_half_way_then_resume_equals_the_uninterrupted_run(finished, tmp
     assert a == b
 
 
+@pytest.mark.parametrize("stage", ["export", "done"])
+def test_a_resume_after_the_dynamic_stage_keeps_its_loss_curves(finished, tmp_path, stage):
+    """A run stopped once its dynamic stage ended (checkpoint at ``export``), or a finished
+    one resumed (``done``), writes the same loss curves as the uninterrupted run."""
+    whole, _ = finished
+    out = tmp_path / stage
+    shutil.copytree(whole.run_dir, out)
+    checkpoint = torch.load(out / CHECKPOINT_NAME, weights_only=True)
+    assert checkpoint["stage"] == "done"
+    checkpoint["stage"] = stage
+    torch.save(checkpoint, out / CHECKPOINT_NAME)
+    resume(out, progress=False)
+    a = json.loads((whole.run_dir / "metrics.json").read_text())["loss_curves"]
+    b = json.loads((out / "metrics.json").read_text())["loss_curves"]
+    assert "dynamic/total" in a and a == b
+
+
 def test_overrides_seed_and_frames_resolve_into_the_config():
     cfg = resolve_config(
         "cpu-tiny",

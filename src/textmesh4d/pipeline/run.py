@@ -255,6 +255,8 @@ class _Run:
         if self.static is not None and "static" in state:
             self.static.load_state_dict(state["static"])
         self.saved_dynamic = state.get("dynamic")
+        if self.saved_dynamic is not None:  # its curves, even where the stage will not run again
+            self.dynamic_history = list(self.saved_dynamic["history"])
         self.frames = state.get("frames")
         if self.clip_runner is not None:
             self.clip_runner.load_state(state.get("clips"))
