@@ -434,7 +434,9 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_the_batch(
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None and not done:
         if (out / "manifest.jsonl").exists():  # replaced atomically on every change
-            done = [e for e in read_manifest(out) if e.status == "done"]
+            # a run's own metrics say it finished at once; the manifest only at the driver's
+            # next look, by when the long job may have finished too
+            done = [e for e in read_manifest(out) if run_state(out / e.run_dir) == "done"]
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     _, err = proc.communicate()
@@ -625,7 +627,13 @@ def s3_batch(whole, cluster, s3_server, tmp_path_factory):
     done: list[ManifestEntry] = []
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None and not done:
-        done = [e for e in _s3_manifest("runs") if e.status == "done"]
+        # a run's metrics in the bucket say it finished at once (uploaded last); the manifest
+        # only after the driver's next look, by when the long job may have finished too
+        done = [
+            e
+            for e in _s3_manifest("runs")
+            if json.loads(_get(f"runs/{e.job}/metrics.json") or b"{}").get("finished")
+        ]
         time.sleep(0.1)
     proc.send_signal(signal.SIGKILL)
     _, err = proc.communicate()
