@@ -209,3 +209,24 @@ def test_the_generate_estimate_is_the_count_over_the_peak():
     assert flops == run_flops(phase_counts(cfg))
     assert peak == pytest.approx(flops / 100e12) and plausible == pytest.approx(peak / 0.4)
     assert estimate_line(cfg, device).startswith(f"estimate: {flops / 1e15:.3g} PFLOP")
+
+
+def test_a_dynamic_step_counts_its_window_not_the_whole_clip():
+    """A step renders, solves and scores W frames: L = 48 at W = 12 costs one L = 12 step."""
+    from textmesh4d.doctor import DeviceInfo, run_estimate
+    from textmesh4d.flops_phases import dynamic_phase_count, phase_counts, run_flops
+    from textmesh4d.pipeline import resolve_config
+
+    def step(frames: int, window: int | None) -> float:
+        cfg = resolve_config("paper", prompt="a panda", frames=frames)
+        cfg.dynamic.window = window
+        return dynamic_phase_count(cfg).step_flops
+
+    assert step(48, 12) == step(12, 12) == step(12, None)  # None: min(native 24, L)
+    assert step(48, None) == step(24, 24) < step(48, 0)  # 0: all L frames at once
+    # a run from a mesh is its dynamic phase: the estimate counts nothing else
+    cfg = resolve_config("cpu-tiny", prompt="a panda")
+    cfg.from_mesh = "mesh.obj"
+    device = DeviceInfo("posed", "cuda", 2**34, 2**34, 100.0, "posed")
+    (dynamic,) = [p for p in phase_counts(cfg) if p.phase == "dynamic"]
+    assert run_estimate(cfg, device)[0] == run_flops([dynamic]) > 0

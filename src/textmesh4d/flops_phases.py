@@ -277,8 +277,13 @@ def dynamic_phase_count(
 
 
 def _dynamic_phase(d, video, faces: int, dtype_name: str, fit: bool) -> PhaseCount:
+    from textmesh4d.dynamic.windows import resolve_window
+    from textmesh4d.guidance.video import native_frames
+
     m = _modules(video, "video", dtype_name)
-    frames, b = d.num_frames, d.views_per_step
+    # a step renders, solves and scores its window's W frames, whatever L is
+    frames = resolve_window(d.window, d.num_frames, native_frames(video))
+    b = d.views_per_step
     c, h, w = _latent(m["vae"], video.height, video.width)
     unet_flops, unet_peak = _unet(m["unet"], (2 * b, c, frames, h, w))
     enc = _encode(m["vae"], video.height, video.width)

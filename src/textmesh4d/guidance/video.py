@@ -83,11 +83,7 @@ class VideoSDS(LatentScoreDistillation):
 
     @property
     def native_frames(self) -> int:
-        if self.config.native_frames is not None:
-            return self.config.native_frames
-        from textmesh4d.guidance.random_weights import is_modelscope
-
-        return 16 if is_modelscope(self.config.model.lower()) else 24
+        return native_frames(self.config)
 
     def on_device_change(self, device: torch.device) -> None:
         self.prompts = self.prompts.to(device)
@@ -115,3 +111,13 @@ class VideoSDS(LatentScoreDistillation):
         grad = sds_gradient(step.eps, step.noise, step.weight, self.distill.grad_clip)
         loss = surrogate_loss(latents, grad)
         return GuidanceOutput(loss, step_logs(step, grad, loss_sds_video=loss.detach()))
+
+
+def native_frames(config: VideoSDSConfig) -> int:
+    """The frames of the clips ``config``'s model was trained on (``native_frames``, else
+    ModelScope's 16, else ZeroScope v2 576w's 24): the dynamic stage's default window."""
+    if config.native_frames is not None:
+        return config.native_frames
+    from textmesh4d.guidance.random_weights import is_modelscope
+
+    return 16 if is_modelscope(config.model.lower()) else 24
