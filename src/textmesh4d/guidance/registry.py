@@ -93,16 +93,8 @@ def build_guidance(
     prompt, unknown config) before anything is optimized.
     """
     check_prompt(prompt)
-    device = torch.device(device or "cpu")
-    if not isinstance(config, (SDSConfig, MVDreamConfig, VSDConfig, VideoSDSConfig)):
-        raise ConfigError(f"no guidance is built from {type(config).__name__}")
-    check_models(config)
-    parts = _components(config, config.model, device)
-    if isinstance(config, SDSConfig):
-        guidance = StableDiffusionSDS(parts, prompt, config)
-    elif isinstance(config, MVDreamConfig):
-        guidance = MVDreamSDS(parts, prompt, config)
-    elif isinstance(config, VSDConfig):
+    device, parts = _loaded(config, device)
+    if isinstance(config, VSDConfig):
         lora = None
         if (
             config.lora_model not in (None, config.model)
@@ -113,10 +105,35 @@ def build_guidance(
             )
         guidance = VSD(parts, prompt, config, lora)
     else:
-        guidance = VideoSDS(parts, prompt, config)
+        guidance = _guidance_class(config)(parts, prompt, config)
     guidance = guidance.to(device)
     _compile_unet(config, [guidance], device)
     return guidance
+
+
+_SHARED_KINDS = (
+    (SDSConfig, StableDiffusionSDS),
+    (MVDreamConfig, MVDreamSDS),
+    (VideoSDSConfig, VideoSDS),
+)
+"""The configs whose guidances may share one set of weights, and the guidance each builds
+(VSD trains a LoRA per guidance)."""
+
+
+def _guidance_class(config: PriorConfig) -> type[Guidance]:
+    return next(guidance for kind, guidance in _SHARED_KINDS if isinstance(config, kind))
+
+
+def _loaded(
+    config: PriorConfig, device: torch.device | str | None
+) -> tuple[torch.device, DiffusionComponents]:
+    """The device and ``config``'s model components on it (ConfigError for an unknown config,
+    ModelNotAvailableError for missing weights)."""
+    device = torch.device(device or "cpu")
+    if not isinstance(config, (VSDConfig, *(kind for kind, _ in _SHARED_KINDS))):
+        raise ConfigError(f"no guidance is built from {type(config).__name__}")
+    check_models(config)
+    return device, _components(config, config.model, device)
 
 
 def _compile_unet(config: PriorConfig, guidances: list[Guidance], device: torch.device) -> None:
@@ -142,17 +159,8 @@ def build_guidances(
         check_prompt(prompt)
     if len(prompts) == 1 or isinstance(config, VSDConfig):
         return [build_guidance(config, prompt, device=device) for prompt in prompts]
-    device = torch.device(device or "cpu")
-    if not isinstance(config, (SDSConfig, MVDreamConfig, VideoSDSConfig)):
-        raise ConfigError(f"no guidance is built from {type(config).__name__}")
-    check_models(config)
-    parts = _components(config, config.model, device)
-    kinds = (
-        (SDSConfig, StableDiffusionSDS),
-        (MVDreamConfig, MVDreamSDS),
-        (VideoSDSConfig, VideoSDS),
-    )
-    cls = next(guidance for kind, guidance in kinds if isinstance(config, kind))
+    device, parts = _loaded(config, device)
+    cls = _guidance_class(config)
     # a shallow copy each: a guidance drops its copy's text encoder once its prompt is encoded
     guidances = [cls(copy.copy(parts), prompt, config).to(device) for prompt in prompts]
     _compile_unet(config, guidances, device)
