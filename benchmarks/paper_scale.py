@@ -292,7 +292,7 @@ def _dynamic_steps(stage):
 def flops_report(preset: str, json_path: Path | None) -> int:
     """Print the per-phase FLOP table of ``preset``, the run's total and the floor per GPU."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from textmesh4d.flops import GPUS, PLAUSIBLE_UTILIZATION, floor_seconds
+    from textmesh4d.flops import GPUS, PLAUSIBLE_UTILIZATION, floor_seconds, gpu_peak
     from textmesh4d.flops_phases import phase_counts, phase_dict, run_flops
 
     cfg = _config(preset, "cpu", [])
@@ -334,8 +334,8 @@ def flops_report(preset: str, json_path: Path | None) -> int:
             f"| {gpu.name} | {gpu.tflops:,.1f} | {_fmt_time(full)} | {_fmt_time(plausible)} | {gpu.source} |"
         )
     levers = _lever_rows(cfg, total)
-    a5000 = next(g for g in GPUS if g.name == "RTX A5000")
-    needed = total / (PAPER_HOURS * 3600) / (a5000.tflops * 1e12)
+    # the share of the card's peak at which the count takes the paper's time
+    needed = floor_seconds(total, gpu_peak("RTX A5000")) / (PAPER_HOURS * 3600)
     print(
         f"\nthe paper's {PAPER_HOURS} h on an RTX A5000 would need {needed:.0%} of its dense "
         "tensor peak for this count"
@@ -364,7 +364,7 @@ def _lever_rows(cfg, base_total: float) -> list[dict]:
     """The run's FLOPs with each lever of the priors, printed as a table; the rows."""
     import copy
 
-    from textmesh4d.flops import GPUS
+    from textmesh4d.flops import floor_seconds, gpu_peak
     from textmesh4d.flops_phases import phase_counts, run_flops
 
     def variant(fn):
@@ -389,13 +389,13 @@ def _lever_rows(cfg, base_total: float) -> list[dict]:
         ("... and SD on 2 of 4 views a step", variant(views2), True, "changes"),
         ("... both", variant(both), True, "changes"),
     ]
-    h100 = next(g for g in GPUS if g.name.startswith("H100"))
+    h100 = gpu_peak("H100")
     print("\n| lever | result | PFLOP in the run | × as configured | H100 floor |")
     print("|---|---|---:|---:|---:|")
     rows = []
     for name, c, fit, effect in cases:
         total = run_flops(phase_counts(c, activations_fit=fit))
-        floor = total / (h100.tflops * 1e12)
+        floor = floor_seconds(total, h100)
         print(
             f"| {name} | {effect} | {total / 1e15:.1f} | {total / base_total:.2f} | {_fmt_time(floor)} |"
         )
