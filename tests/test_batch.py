@@ -1,8 +1,8 @@
 """``textmesh4d batch`` on a local Ray cluster (2 CPUs, started here) and ``textmesh4d report``.
 
 The jobs are cpu-tiny runs made tiny through ``--set`` (2 NeuS steps, 1 refinement step,
-2 dynamic steps; one job 12 dynamic steps so that it is still running when another one has
-finished). The Ray tests share one cluster and one uninterrupted batch, and run in one xdist
+2 dynamic steps; one job 200 dynamic steps, about 9 s more, so that it is still running when
+another one has finished and uploaded). The Ray tests share one cluster and one uninterrupted batch, and run in one xdist
 worker (``xdist_group``; ``make test`` passes ``--dist loadgroup``).
 """
 
@@ -55,9 +55,12 @@ TINY = [
     "checkpoints.preview_every=0",
 ]
 SETS = [a for o in TINY for a in ("--set", o)]
+LONG_STEPS = 200
+"""Dynamic steps of the long job (a cpu-tiny step takes about 45 ms: 12 left it under half a
+second behind a 2-step job, which a loaded machine's upload and manifest lag could exceed)."""
 PROMPTS = [
     {"prompt": "a cat walking"},
-    {"prompt": "a dog running", "set": ["dynamic.steps=12"]},
+    {"prompt": "a dog running", "set": [f"dynamic.steps={LONG_STEPS}"]},
     {"prompt": "a bird flapping its wings"},
     {"prompt": "a fish swimming"},
 ]
@@ -402,7 +405,9 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
         assert e.geometry["jitter"] == metrics["geometry"]["jitter_mean"]
         assert e.geometry["flipped_fraction"] == metrics["geometry"]["flipped_fraction_mean"]
     curves = json.loads((out / entries[1].run_dir / "metrics.json").read_text())["loss_curves"]
-    assert len(curves["dynamic/total"]) == 12  # the line's own set applies after the command's
+    assert (
+        len(curves["dynamic/total"]) == LONG_STEPS
+    )  # the line's own set applies after the command's
     # the same command again: every job is finished, nothing runs, nothing is rewritten
     before = {e.job: _files(out / e.run_dir) for e in entries}
     capsys.readouterr()
