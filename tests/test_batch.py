@@ -27,6 +27,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from textmesh4d.batch.driver import plan_batch
 from textmesh4d.batch.jobs import (
     Job,
     make_jobs,
@@ -36,11 +37,21 @@ from textmesh4d.batch.jobs import (
     run_state,
     slug,
 )
-from textmesh4d.batch.manifest import ManifestEntry, read_manifest, status_table, summarize_run
+from textmesh4d.batch.manifest import (
+    ATTEMPT_KEYS,
+    ManifestEntry,
+    read_attempt,
+    read_manifest,
+    status_table,
+    summarize_run,
+    write_attempt,
+    write_manifest,
+)
 from textmesh4d.batch.report import CSV_COLUMNS, curve_svg, write_report
 from textmesh4d.cli import main
 from textmesh4d.errors import ConfigError, RunInUseError, StorageError
 from textmesh4d.export import read_sequence
+from textmesh4d.rundir import hold
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 CUBE = SRC / "textmesh4d" / "assets" / "cube.obj"
@@ -242,6 +253,38 @@ def test_summarize_run_reads_the_runs_metrics(tmp_path):
     assert summarize_run(missing, tmp_path) == missing  # no metrics: the entry as it was
 
 
+def test_a_finished_run_keeps_its_own_attempt_record_in_the_plan(tmp_path):
+    # three finished runs: one whose end no manifest heard (a driver killed at that moment),
+    # one killed after the pipeline ended but before its record was completed, one from before
+    # runs kept a record
+    prompts = tmp_path / "prompts.txt"
+    prompts.write_text("a cat\na dog\na fish\n")
+    jobs = make_jobs(read_prompts(prompts), preset="cpu-tiny")
+    heard = dict(node="10.0.0.9", node_id="old", cuda_visible_devices="1", started_at=1.0)
+    heard.update(ended_at=2.0, attempt_seconds=1.0)
+    write_manifest(
+        tmp_path,
+        [ManifestEntry(job=j.name, prompt=j.prompt, seed=0, run_dir=j.name, **heard) for j in jobs],
+    )
+    for job in jobs:
+        (tmp_path / job.name).mkdir()
+        (tmp_path / job.name / "metrics.json").write_text('{"finished": true, "stage": "done"}')
+    full = dict(node="10.0.0.2", node_id="n2", cuda_visible_devices="", started_at=5.0)
+    full.update(ended_at=9.5, attempt_seconds=4.25, peak_memory={"cpu_max_rss_bytes": 7})
+    write_attempt(tmp_path / jobs[0].name, full)
+    started = dict(node="10.0.0.3", node_id="n3", cuda_visible_devices="0", started_at=6.0)
+    write_attempt(tmp_path / jobs[1].name, started)
+    entries, _ = plan_batch(jobs, tmp_path, force=False)
+    assert [e.status for e in entries] == ["done"] * 3
+    for key in ATTEMPT_KEYS:
+        assert getattr(entries[0], key) == full[key], key
+        assert getattr(entries[1], key) == started.get(key), key  # none of the older attempt's
+        assert getattr(entries[2], key) == heard.get(key), key
+    assert read_attempt(tmp_path / jobs[2].name) == {}
+    (tmp_path / jobs[2].name / "attempt.json").write_text("[1, 2")  # not JSON: no record
+    assert read_attempt(tmp_path / jobs[2].name) == {}
+
+
 def test_status_table_lists_every_job_and_counts_them():
     entries = [
         ManifestEntry(job="a-s0-1", prompt="a", seed=0, status="done", wall_time_seconds=12.25),
@@ -371,6 +414,18 @@ def _files(run_dir: Path) -> dict[str, tuple[str, int]]:
     }
 
 
+def _held(paths: list[Path]) -> bool:
+    """Whether a process (a killed driver's task that Ray has not stopped yet) holds one of
+    ``paths`` (run directories, or scratch folders' lock files): :func:`rundir.hold`."""
+    for path in paths:
+        try:
+            with hold(path, 0.0, lambda: "held"):
+                pass
+        except RunInUseError:
+            return True
+    return False
+
+
 def _same_results(a: Path, b: Path) -> None:
     left, right = load_file(a / "result.safetensors"), load_file(b / "result.safetensors")
     assert left.keys() == right.keys()
@@ -404,6 +459,11 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
         assert e.peak_memory["cpu_max_rss_bytes"] == metrics["peak_memory"]["cpu_max_rss_bytes"]
         assert e.geometry["jitter"] == metrics["geometry"]["jitter_mean"]
         assert e.geometry["flipped_fraction"] == metrics["geometry"]["flipped_fraction_mean"]
+        attempt = read_attempt(out / e.run_dir)  # the task's record: what it returned
+        assert attempt.keys() == set(ATTEMPT_KEYS)
+        for key in set(ATTEMPT_KEYS) - {"peak_memory"}:  # the manifest's peaks: the run's
+            assert attempt[key] == getattr(e, key), key
+        assert attempt["started_at"] < attempt["ended_at"]
     curves = json.loads((out / entries[1].run_dir / "metrics.json").read_text())["loss_curves"]
     assert (
         len(curves["dynamic/total"]) == LONG_STEPS
@@ -414,6 +474,7 @@ def test_a_batch_of_four_prompts_finishes_with_four_valid_glbs(whole, prompt_fil
     assert main([*batch_args(prompt_file, out, cluster, gpus="1"), "--cpus-per-job", "0.5"]) == 0
     assert "4 done, 0 failed of 4 jobs" in capsys.readouterr().out
     assert {e.job: _files(out / e.run_dir) for e in entries} == before
+    assert read_manifest(out) == entries  # the plan of finished jobs changes none of their fields
     assert main(["batch", "--status", str(out)]) == 0
     table = capsys.readouterr().out
     assert table.strip().endswith("4 done, 0 failed, 0 running, 0 pending of 4 jobs")
@@ -450,9 +511,9 @@ def test_sigkill_of_the_driver_then_the_same_command_finishes_the_batch(
     assert proc.returncode == -signal.SIGKILL
     # Ray stops the dead driver's tasks; wait until no run directory changes any more
     snapshot = None
-    for _ in range(100):
+    for _ in range(100):  # until no run directory is held or changes (checkpoints are 2 s apart)
         now = {p.name: _files(p) for p in out.iterdir() if p.is_dir()}
-        if now == snapshot:
+        if now == snapshot and not _held([p for p in out.iterdir() if p.is_dir()]):
             break
         snapshot = now
         time.sleep(1.0)
@@ -643,10 +704,13 @@ def s3_batch(whole, cluster, s3_server, tmp_path_factory):
     proc.send_signal(signal.SIGKILL)
     _, err = proc.communicate()
     assert done, (proc.returncode, err.decode()[-3000:])
+    from textmesh4d.batch.storage import scratch_lock
+
     snapshot = None
-    for _ in range(100):  # until the killed driver's tasks have stopped uploading
+    scratch = [scratch_lock(f"{uri}/{e.job}") for e in _s3_manifest("runs")]
+    for _ in range(100):  # until the killed driver's tasks have ended (they hold their scratch)
         now = _bucket("runs")
-        if now == snapshot:
+        if now == snapshot and not _held(scratch):
             break
         snapshot = now
         time.sleep(1.0)
@@ -744,7 +808,6 @@ def test_an_unsupported_url_is_refused_before_any_work(uri, message, tmp_path, m
 def test_a_scratch_run_waits_for_another_task_of_its_job_on_this_node(s3_server):
     _need_s3(s3_server)
     from textmesh4d.batch.storage import scratch_folder, scratch_run
-    from textmesh4d.rundir import hold
 
     url = f"s3://{BUCKET}/held/job"
     scratch = scratch_folder(url)
@@ -809,6 +872,38 @@ def test_a_failed_upload_is_tried_again_and_a_lasting_one_fails_the_job_in_one_l
             (local / "checkpoints" / "latest.pt").write_bytes(b"step 20")
             wait_for(lambda: uploader.failures >= 2)
     assert _get("flaky/job/checkpoints/latest.pt") == b"step 10"
+
+
+def test_the_url_shows_a_run_finished_only_once_all_of_it_is_there(s3_server):
+    _need_s3(s3_server)
+    from textmesh4d.batch.storage import scratch_run
+
+    def wait_for(predicate):
+        deadline = time.monotonic() + 30
+        while not predicate():
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+
+    with scratch_run(f"s3://{BUCKET}/ending/job") as (local, uploader):
+        (local / "checkpoints").mkdir(parents=True, exist_ok=True)
+        (local / "metrics.json").write_text('{"stage": "dynamic"}')
+        checkpoint = local / "checkpoints" / "latest.pt"
+        checkpoint.write_bytes(b"step 50")
+        wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
+        assert _get("ending/job/metrics.json") == b'{"stage": "dynamic"}'
+        # the pipeline's end: exports, the done checkpoint, metrics that say finished
+        (local / "animation.glb").write_bytes(b"glTF")
+        (local / "metrics.json").write_text('{"stage": "done", "finished": true}')
+        stamp = checkpoint.stat().st_mtime_ns
+        checkpoint.write_bytes(b"done")
+        os.utime(checkpoint, ns=(stamp + 10**9, stamp + 10**9))  # newer, however coarse the clock
+        wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
+        assert _get("ending/job/checkpoints/latest.pt") == b"done"
+        assert _get("ending/job/metrics.json") == b'{"stage": "dynamic"}'  # not yet finished
+        assert _get("ending/job/animation.glb") is None
+    assert _get("ending/job/metrics.json") == b'{"stage": "done", "finished": true}'
+    assert _get("ending/job/animation.glb") == b"glTF"
+    assert not any(".metrics-upload" in k for k in _bucket("ending"))
 
 
 def test_s3_faults_are_one_line_errors_before_any_job(s3_server, tmp_path, monkeypatch, capsys):

@@ -37,11 +37,14 @@ from tqdm.auto import tqdm
 
 from textmesh4d.batch.jobs import Job, run_state
 from textmesh4d.batch.manifest import (
+    ATTEMPT_KEYS,
     MANIFEST_NAME,
     ManifestEntry,
     manifest_path,
+    read_attempt,
     read_manifest,
     summarize_run,
+    write_attempt,
 )
 from textmesh4d.batch.storage import BatchView, local_path, open_store
 from textmesh4d.config import param, to_dict, validate
@@ -56,16 +59,6 @@ LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
 
 REMOTE_POLL_SECONDS = 2.0
 """Seconds between the driver's downloads of the running jobs' metrics from object storage."""
-RESULT_KEYS = (
-    "attempt_seconds",
-    "peak_memory",
-    "node",
-    "node_id",
-    "cuda_visible_devices",
-    "started_at",
-    "ended_at",
-)
-"""What a task's return value sets in its manifest entry."""
 
 
 class BatchError(TextMesh4DError):
@@ -125,21 +118,22 @@ def execute_job(
         "node": ray.util.get_node_ip_address(),
         "node_id": context.get_node_id(),
         "cuda_visible_devices": ",".join(gpu_ids),
+        "started_at": started_at,
     }
     try:
         _check_device(gpus, str(config.get("preset")))
     except TextMesh4DError as exc:
         result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}
-        return {**result, **record, "started_at": started_at, "ended_at": time.time()}
+        return {**result, **record, "ended_at": time.time()}
     if is_remote(run_dir):
         try:
             with scratch_run(run_dir, wait_seconds) as (local, _):
-                result = _run_job(config, str(local))
+                result = _run_job(config, str(local), record)
         except TextMesh4DError as exc:  # a download or an upload failed
             result = {"status": "failed", "error": one_line(str(exc)), "attempt_seconds": None}
     else:
-        result = _run_job(config, run_dir, wait_seconds)
-    return {**result, **record, "started_at": started_at, "ended_at": time.time()}
+        result = _run_job(config, run_dir, record, wait_seconds)
+    return {**record, "ended_at": time.time(), **result}
 
 
 def _check_device(gpus: float, preset: str) -> None:
@@ -154,11 +148,17 @@ def _check_device(gpus: float, preset: str) -> None:
         check_share(gpus, preset, torch.cuda.get_device_properties(0).total_memory)
 
 
-def _run_job(config: dict[str, Any], run_dir: str, wait_seconds: float = 0.0) -> dict[str, Any]:
-    """The pipeline on the local run directory ``run_dir``: status, error, time, peaks.
+def _run_job(
+    config: dict[str, Any], run_dir: str, record: dict[str, Any], wait_seconds: float = 0.0
+) -> dict[str, Any]:
+    """The pipeline on the local run directory ``run_dir``: status, error, time, peaks (and,
+    when it ran, ended_at).
 
     What the folder holds is read once no other process holds it (``wait_seconds``): a task
-    of a killed driver may still be writing it, and may even finish it meanwhile."""
+    of a killed driver may still be writing it, and may even finish it meanwhile. Once the
+    pipeline has returned, ``record`` (this attempt's node, GPUs, start) and the result go to
+    the run's attempt.json: the manifest's fields of a run that finished unseen by a killed
+    driver come from there (:func:`plan_batch`)."""
     import torch
 
     from textmesh4d.config import from_dict
@@ -170,7 +170,7 @@ def _run_job(config: dict[str, Any], run_dir: str, wait_seconds: float = 0.0) ->
         torch.cuda.reset_peak_memory_stats()
     reset_peak_rss()  # a worker runs many tasks: the peak is this job's
     start = time.perf_counter()
-    status, error = "done", None
+    status, error, state = "done", None, None
     try:
         if Path(run_dir).is_dir():
             with RunDirectory(run_dir, force=True).claim(wait_seconds):
@@ -197,12 +197,20 @@ def _run_job(config: dict[str, Any], run_dir: str, wait_seconds: float = 0.0) ->
     if cuda:
         peak["cuda_max_allocated_bytes"] = int(torch.cuda.max_memory_allocated())
         torch.cuda.empty_cache()
-    return {
+    result = {
         "status": status,
         "error": error,
         "attempt_seconds": time.perf_counter() - start,
         "peak_memory": peak,
     }
+    if state in ("started", "new"):
+        result["ended_at"] = time.time()
+        if Path(run_dir).is_dir():  # not for a job refused before its run directory was made
+            try:
+                write_attempt(run_dir, {**record, **result})
+            except TextMesh4DError as exc:  # the job's own result stands; the driver has it
+                log.warning("%s", exc)
+    return result
 
 
 def one_line(text: str) -> str:
@@ -235,10 +243,11 @@ def plan_batch(jobs: list[Job], out: Path, force: bool) -> tuple[list[ManifestEn
         if force:
             pass  # every job starts again (run_batch forgets its run once the checks passed)
         elif state == "done":
+            # the attempt that finished it: its own record, else what the manifest heard
             previous = old.get(job.name)
-            if previous is not None:
-                for key in RESULT_KEYS:  # the attempt that finished it
-                    setattr(entry, key, getattr(previous, key))
+            attempt = read_attempt(run)
+            for key in ATTEMPT_KEYS:
+                setattr(entry, key, attempt.get(key) if attempt else getattr(previous, key, None))
             entry = summarize_run(dataclasses.replace(entry, status="done"), out)
         elif state == "started":
             try:
@@ -431,7 +440,7 @@ def _drive(refs, entries, seen, view: BatchView, config, progress, command) -> N
                 view.pull([entries[i].run_dir])
                 e = entries[i]
                 e.status, e.error = result["status"], result.get("error")
-                for key in RESULT_KEYS:
+                for key in ATTEMPT_KEYS:
                     if result.get(key) is not None:
                         setattr(e, key, result[key])
                 entries[i] = summarize_run(e, out)

@@ -302,14 +302,18 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
+def says_finished(metrics: str | Path) -> bool:
+    """Whether the metrics file ``metrics`` says its run finished (False when it is missing or
+    unreadable: written atomically, so unreadable means foreign, and resume decides)."""
+    try:
+        return json.loads(Path(metrics).read_text(encoding="utf-8")).get("finished") is True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def run_state(run_dir: str | Path) -> RunState:
     """What ``run_dir`` holds: ``done`` (its metrics say finished), ``started``, or ``new``."""
     run_dir = Path(run_dir)
-    metrics = run_dir / "metrics.json"
-    if metrics.is_file():
-        try:
-            if json.loads(metrics.read_text(encoding="utf-8")).get("finished") is True:
-                return "done"
-        except (OSError, json.JSONDecodeError):
-            pass  # written atomically, so unreadable means foreign: resume decides
+    if says_finished(run_dir / "metrics.json"):
+        return "done"
     return "started" if (run_dir / "config.json").is_file() else "new"

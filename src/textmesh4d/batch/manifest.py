@@ -16,10 +16,24 @@ from pathlib import Path
 from typing import Any
 
 from textmesh4d.errors import ConfigError
-from textmesh4d.fileio import write_text
+from textmesh4d.fileio import write_json, write_text
 
 MANIFEST_NAME = "manifest.jsonl"
 """File name of the manifest inside a batch directory."""
+ATTEMPT_NAME = "attempt.json"
+"""The batch task's record of the attempt that last ran a run directory's pipeline (written
+when the pipeline returns): what the manifest keeps of a run whose end a killed driver never
+heard."""
+ATTEMPT_KEYS = (
+    "attempt_seconds",
+    "peak_memory",
+    "node",
+    "node_id",
+    "cuda_visible_devices",
+    "started_at",
+    "ended_at",
+)
+"""The fields of a manifest entry that describe the attempt that last ran the job."""
 STATUSES = ("done", "failed", "running", "pending")
 """A job's status: finished, failed with its error, running now, or not (yet) running."""
 GEOMETRY_KEYS = ("flipped_fraction", "edge_distortion", "jitter", "volume_ratio")
@@ -119,6 +133,22 @@ def read_metrics(run_dir: str | Path) -> dict[str, Any] | None:
         return json.loads((Path(run_dir) / "metrics.json").read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return None
+
+
+def write_attempt(run_dir: str | Path, record: dict[str, Any]) -> Path:
+    """Replace the run directory's ``attempt.json`` with ``record`` (ATTEMPT_KEYS), atomically."""
+    return write_json(Path(run_dir) / ATTEMPT_NAME, {k: record.get(k) for k in ATTEMPT_KEYS})
+
+
+def read_attempt(run_dir: str | Path) -> dict[str, Any]:
+    """The run directory's attempt record, its unknown fields left out ({} when it has none)."""
+    try:
+        data = json.loads((Path(run_dir) / ATTEMPT_NAME).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {k: data[k] for k in ATTEMPT_KEYS if data.get(k) is not None}
 
 
 def summarize_run(entry: ManifestEntry, batch_dir: str | Path) -> ManifestEntry:

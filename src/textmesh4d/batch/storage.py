@@ -7,7 +7,7 @@ environment (for S3: ``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_END
 ``AWS_PROFILE``), never from a flag.
 
 With a URL, the driver keeps a small local view of the batch (the manifest and each job's
-``config.json`` / ``metrics.json``) and writes the manifest back to the URL; each job runs in
+``config.json`` / ``attempt.json`` / ``metrics.json``) and writes the manifest back to the URL; each job runs in
 a scratch folder on its node (:func:`scratch_run`): it downloads what the URL holds of its run
 (so a retried task resumes from the last uploaded checkpoint), uploads its checkpoint as soon
 as the pipeline writes one, and uploads the whole run directory when it ends, ``metrics.json``
@@ -35,6 +35,8 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
+from textmesh4d.batch.jobs import says_finished
+from textmesh4d.batch.manifest import ATTEMPT_NAME
 from textmesh4d.errors import ConfigError, StorageError
 from textmesh4d.rundir import hold
 
@@ -44,7 +46,7 @@ RUN_STATE_FILES = ("config.json", "metrics.json", "run.log", "checkpoints/latest
 """What a job downloads of its run before it starts: enough to resume it."""
 CHECKPOINT_FILES = ("checkpoints/latest.pt", "config.json", "metrics.json")
 """What a job uploads whenever its checkpoint changes (metrics.json last: the driver sees the
-job move by it)."""
+job move by it; never one that says finished, which only the run's final upload sends)."""
 UPLOAD_POLL_SECONDS = 0.2
 """Seconds between a job's looks at its checkpoint's modification time."""
 UPLOAD_RETRY_SECONDS = 1.0
@@ -209,7 +211,8 @@ def split_run_url(run_url: str) -> tuple[Store, str]:
 
 class BatchView:
     """The batch directory as the driver reads it: the local folder itself, or a local view
-    of a URL's manifest and each job's config.json and metrics.json (:meth:`pull`)."""
+    of a URL's manifest and each job's config.json, attempt.json and metrics.json
+    (:meth:`pull`)."""
 
     def __init__(self, store: Store, path: Path) -> None:
         self.store, self.path = store, path
@@ -221,7 +224,7 @@ class BatchView:
             return
         self._pulled = time.monotonic()
         for name in names:
-            for file in ("config.json", "metrics.json"):
+            for file in ("config.json", ATTEMPT_NAME, "metrics.json"):
                 if not self.store.get_file(f"{name}/{file}", self.path / name / file):
                     (self.path / name / file).unlink(missing_ok=True)
 
@@ -283,8 +286,11 @@ class _CheckpointUploader(threading.Thread):
             return
         try:
             for name in CHECKPOINT_FILES:
-                if (self.run_dir / name).is_file():
-                    self.store.put_file(self.run_dir / name, f"{self.rel}/{name}")
+                path = self.run_dir / name
+                if name == "metrics.json":
+                    path = self._unfinished_metrics()
+                if path is not None and path.is_file():
+                    self.store.put_file(path, f"{self.rel}/{name}")
         except Exception as exc:  # tried again; reported if the job's end cannot upload either
             self.error, self.failures = exc, self.failures + 1
             log.warning(
@@ -294,6 +300,16 @@ class _CheckpointUploader(threading.Thread):
             )
             return
         self.seen, self.error, self.failures = stamp, None, 0
+
+    def _unfinished_metrics(self) -> Path | None:
+        """A copy of metrics.json beside the run directory, None once it says finished: the
+        URL shows a run finished only when everything else of it is there."""
+        copy = self.run_dir.with_name(".metrics-upload.json")
+        try:
+            shutil.copyfile(self.run_dir / "metrics.json", copy)  # the pipeline replaces it
+        except OSError:
+            return None
+        return None if says_finished(copy) else copy
 
 
 def _upload_with_retries(store: Store, run_dir: Path, rel: str) -> None:
@@ -319,6 +335,13 @@ def scratch_folder(run_url: str) -> Path:
     return Path(tempfile.gettempdir()) / f"textmesh4d-job-{digest}"
 
 
+def scratch_lock(run_url: str) -> Path:
+    """``TMP/textmesh4d-job-<hash>.lock``: the file a task running the job at ``run_url`` on
+    this node holds (:func:`~textmesh4d.rundir.hold`)."""
+    scratch = scratch_folder(run_url)
+    return scratch.with_name(scratch.name + ".lock")
+
+
 @contextlib.contextmanager
 def scratch_run(
     run_url: str, wait_seconds: float = 0.0
@@ -336,8 +359,7 @@ def scratch_run(
     RunInUseError; one on another node is not seen.
     """
     store, rel = split_run_url(run_url)
-    scratch = scratch_folder(run_url)
-    lock = scratch.with_name(scratch.name + ".lock")
+    scratch, lock = scratch_folder(run_url), scratch_lock(run_url)
     busy = f"{run_url} is being run by another task on this node; run the command again once it has ended"
     with hold(lock, wait_seconds, lambda: busy):
         shutil.rmtree(scratch, ignore_errors=True)
