@@ -164,7 +164,7 @@ def test_a_batch_job_waits_for_a_killed_drivers_task_and_skips_what_it_finished(
     (run_dir / "config.json").write_text("{}")  # a started run, as the old task left it
     proc = _holder(run_dir, tmp_path, 600)
     try:
-        held = _run_job({}, str(run_dir), wait_seconds=0)
+        held = _run_job({}, str(run_dir), {"node": "here"}, wait_seconds=0)
         assert held["status"] == "failed" and "being written by another process" in held["error"]
     finally:
         proc.kill()
@@ -172,9 +172,10 @@ def test_a_batch_job_waits_for_a_killed_drivers_task_and_skips_what_it_finished(
     # the old task finishes the run while the new one waits: nothing is run again
     proc = _holder(run_dir, tmp_path, 1.0, "finish")
     try:
-        result = _run_job({}, str(run_dir), wait_seconds=60)
+        result = _run_job({}, str(run_dir), {"node": "here"}, wait_seconds=60)
         assert _released(tmp_path) and result["status"] == "done", result
         assert json.loads((run_dir / "metrics.json").read_text()) == {"finished": True}
+        assert not (run_dir / "attempt.json").exists()  # the old task's run: not this attempt's
     finally:
         proc.kill()
         proc.wait()
