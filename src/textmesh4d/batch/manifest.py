@@ -87,7 +87,8 @@ class ManifestEntry:
     started_at: float | None = None
     """When the job's last attempt started (seconds since the epoch, on its node's clock)."""
     ended_at: float | None = None
-    """When the job's last attempt ended (seconds since the epoch, on its node's clock)."""
+    """When the pipeline of the job's last attempt returned (for one that failed before its
+    pipeline ran: when the task ended; seconds since the epoch, on its node's clock)."""
 
     def to_json(self) -> str:
         """The entry as one line of JSON."""
