@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -476,4 +477,14 @@ def loop_closure(frames: Tensor) -> dict[str, float | None]:
     ratio = lambda a, b: a / b if b > tiny else None  # noqa: E731
     out["displacement_ratio"] = ratio(out["wrap_displacement"], out["median_displacement"])
     out["velocity_ratio"] = ratio(out["wrap_velocity_change"], out["median_velocity_change"])
+    return out
+
+
+def motion_figures(frames: Tensor, rest: Tensor, faces: Tensor) -> dict[str, Any]:
+    """metrics.json's figures of one animation ``frames (L,V,3)`` of the mesh ``rest (V,3)``,
+    ``faces (F,3)``: ``geometry`` (:func:`sequence_metrics`) and, from
+    LOOP_CLOSURE_MIN_FRAMES frames on, ``loop_closure``."""
+    out: dict[str, Any] = {"geometry": sequence_metrics(frames, rest, faces)}
+    if frames.shape[0] >= LOOP_CLOSURE_MIN_FRAMES:
+        out["loop_closure"] = loop_closure(frames)
     return out

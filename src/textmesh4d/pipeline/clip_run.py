@@ -128,11 +128,7 @@ class ClipRunner:
 
     def metrics(self, canonical: Mesh) -> dict[str, Any]:
         """metrics.json's ``clips``: each clip's prompt, frames, loop and geometry figures."""
-        from textmesh4d.geometry.metrics import (
-            LOOP_CLOSURE_MIN_FRAMES,
-            loop_closure,
-            sequence_metrics,
-        )
+        from textmesh4d.geometry.metrics import motion_figures
 
         rest = canonical.vertices.detach().cpu()
         faces = canonical.faces.cpu()
@@ -143,8 +139,6 @@ class ClipRunner:
                 "prompt": clip.prompt,
                 "frames": int(frames.shape[0]),
                 "loop": self.dynamic_config(i).loop,
-                "geometry": sequence_metrics(frames, rest, faces),
+                **motion_figures(frames, rest, faces),
             }
-            if frames.shape[0] >= LOOP_CLOSURE_MIN_FRAMES:
-                out[clip.name]["loop_closure"] = loop_closure(frames)
         return out

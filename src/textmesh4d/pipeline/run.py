@@ -500,11 +500,7 @@ class _Run:
         return metrics
 
     def final_metrics(self) -> dict[str, Any]:
-        from textmesh4d.geometry.metrics import (
-            LOOP_CLOSURE_MIN_FRAMES,
-            loop_closure,
-            sequence_metrics,
-        )
+        from textmesh4d.geometry.metrics import motion_figures
 
         assert self.frames is not None
         _, _, canonical = self.dynamic_inputs()
@@ -512,19 +508,15 @@ class _Run:
         if self.clip_runner is not None:
             # the run's frames are its first clip's: their figures are that clip's
             clips = self.clip_runner.metrics(canonical)
-            first = clips[self.clip_runner.clips[0].name]
-            out: dict[str, Any] = {"geometry": first["geometry"], "exports": exports}
-            if "loop_closure" in first:
-                out["loop_closure"] = first["loop_closure"]
-            out["clips"] = clips
+            figures = clips[self.clip_runner.clips[0].name]
         else:
-            frames = self.frames.cpu()
-            geometry = sequence_metrics(
-                frames, canonical.vertices.detach().cpu(), canonical.faces.cpu()
-            )
-            out = {"geometry": geometry, "exports": exports}
-            if frames.shape[0] >= LOOP_CLOSURE_MIN_FRAMES:
-                out["loop_closure"] = loop_closure(frames)
+            rest, faces = canonical.vertices.detach().cpu(), canonical.faces.cpu()
+            figures = motion_figures(self.frames.cpu(), rest, faces)
+        out: dict[str, Any] = {"geometry": figures["geometry"], "exports": exports}
+        if "loop_closure" in figures:
+            out["loop_closure"] = figures["loop_closure"]
+        if self.clip_runner is not None:
+            out["clips"] = clips
         self.memory.start("evaluation")
         out["clip"] = self.clip_score(canonical)
         self.memory.stop()
