@@ -414,6 +414,14 @@ def _files(run_dir: Path) -> dict[str, tuple[str, int]]:
     }
 
 
+def _wait_for(predicate) -> None:
+    """Until ``predicate()`` holds; failing after 30 s."""
+    deadline = time.monotonic() + 30
+    while not predicate():
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+
+
 def _held(paths: list[Path]) -> bool:
     """Whether a process (a killed driver's task that Ray has not stopped yet) holds one of
     ``paths`` (run directories, or scratch folders' lock files): :func:`rundir.hold`."""
@@ -847,18 +855,12 @@ def test_a_failed_upload_is_tried_again_and_a_lasting_one_fails_the_job_in_one_l
 
     monkeypatch.setattr(Store, "put_file", refusing)
 
-    def wait_for(predicate):
-        deadline = time.monotonic() + 30
-        while not predicate():
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
-
     # two refusals in a row: the checkpoint goes up on the third try, while the job runs
     refusals[0] = 2
     with scratch_run(f"s3://{BUCKET}/flaky/job") as (local, uploader):
         (local / "checkpoints").mkdir(parents=True, exist_ok=True)
         (local / "checkpoints" / "latest.pt").write_bytes(b"step 10")
-        wait_for(lambda: uploader.failures == 0 and uploader.seen is not None)
+        _wait_for(lambda: uploader.failures == 0 and uploader.seen is not None)
         assert _get("flaky/job/checkpoints/latest.pt") == b"step 10" and uploader.error is None
         assert tries.count("job/checkpoints/latest.pt") == 3
         (local / "metrics.json").write_text('{"finished": true}')
@@ -870,7 +872,7 @@ def test_a_failed_upload_is_tried_again_and_a_lasting_one_fails_the_job_in_one_l
         with scratch_run(f"s3://{BUCKET}/flaky/job") as (local, uploader):
             refusals[0] = 10**6
             (local / "checkpoints" / "latest.pt").write_bytes(b"step 20")
-            wait_for(lambda: uploader.failures >= 2)
+            _wait_for(lambda: uploader.failures >= 2)
     assert _get("flaky/job/checkpoints/latest.pt") == b"step 10"
 
 
@@ -878,18 +880,12 @@ def test_the_url_shows_a_run_finished_only_once_all_of_it_is_there(s3_server):
     _need_s3(s3_server)
     from textmesh4d.batch.storage import scratch_run
 
-    def wait_for(predicate):
-        deadline = time.monotonic() + 30
-        while not predicate():
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
-
     with scratch_run(f"s3://{BUCKET}/ending/job") as (local, uploader):
         (local / "checkpoints").mkdir(parents=True, exist_ok=True)
         (local / "metrics.json").write_text('{"stage": "dynamic"}')
         checkpoint = local / "checkpoints" / "latest.pt"
         checkpoint.write_bytes(b"step 50")
-        wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
+        _wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
         assert _get("ending/job/metrics.json") == b'{"stage": "dynamic"}'
         # the pipeline's end: exports, the done checkpoint, metrics that say finished
         (local / "animation.glb").write_bytes(b"glTF")
@@ -897,7 +893,7 @@ def test_the_url_shows_a_run_finished_only_once_all_of_it_is_there(s3_server):
         stamp = checkpoint.stat().st_mtime_ns
         checkpoint.write_bytes(b"done")
         os.utime(checkpoint, ns=(stamp + 10**9, stamp + 10**9))  # newer, however coarse the clock
-        wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
+        _wait_for(lambda: uploader.seen == checkpoint.stat().st_mtime_ns)  # its round is over
         assert _get("ending/job/checkpoints/latest.pt") == b"done"
         assert _get("ending/job/metrics.json") == b'{"stage": "dynamic"}'  # not yet finished
         assert _get("ending/job/animation.glb") is None
